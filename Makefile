@@ -1,0 +1,37 @@
+# Setup and entry points. `make study` runs the whole study; `make test` runs the test suite.
+# Both create .venv on first use. The CPU build of torch is installed first when the venv has no
+# torch (a bare `torch` requirement would otherwise pull a multi-GB CUDA build); a torch you
+# installed yourself into the venv is kept. Override TORCH_SPEC for another build.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.truckvla-installed
+
+.PHONY: setup study test lint bench clean-data
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/dvc config --local core.analytics false
+	touch $(STAMP)
+
+study: $(STAMP)
+	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
+	@echo "Study artifacts are under data/ (ingest report: data/windows/ingest_report.json)."
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	for script in bench/*.py; do echo "== $$script"; $(BIN)/python $$script || exit 1; done
+
+clean-data:
+	rm -rf data/raw data/windows data/splits

@@ -1,0 +1,40 @@
+"""What every stage script shares: its params, JSON output, and one way to fail."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+from truckvla.config import Params, ParamsError, load_params
+
+PARAMS_FILE = Path("params.yaml")
+
+
+class StageError(RuntimeError):
+    """A stage cannot do its work; the message says why and what to run or fix."""
+
+
+def params() -> Params:
+    return load_params(PARAMS_FILE)
+
+
+def workers(requested: int) -> int:
+    return requested if requested > 0 else (os.cpu_count() or 1)
+
+
+def write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+    tmp.replace(path)
+
+
+def run(main) -> None:
+    """Run a stage's main(), turning expected failures into one clear line and exit status 1."""
+    try:
+        main()
+    except (StageError, ParamsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None

@@ -1,0 +1,105 @@
+"""DVC stage `ingest`: MCAP logs -> prediction windows.
+
+Reads every `*.mcap` under each corpus directory of `ingest.sources` through the configured topic
+map and writes
+  data/windows/windows.parquet          one row per window (truckvla.logs.windows.window_row)
+  data/windows/images/<corpus>.parquet  image_id -> JPEG bytes of every referenced frame
+  data/windows/ingest_report.json       files read, windows made, every rejection with its reason
+A bad file or window is rejected with a reason and the rest goes on; the stage fails only when
+nothing usable remains, or on the first rejection when `ingest.strict` is set.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+from truckvla.logs.mcap_reader import LogError, read_log
+from truckvla.logs.topics import TopicMap
+
+from stages.common import StageError, params, run, workers, write_json
+from truckvla.config import IngestConfig
+from truckvla.logs.windows import LogWindows, Rejection, make_windows
+
+OUT = Path("data/windows")
+IMAGE_SCHEMA = pa.schema([("image_id", pa.string()), ("jpeg", pa.binary())])
+
+
+def topic_map(cfg: IngestConfig) -> TopicMap:
+    return TopicMap(cameras=dict(cfg.topics.cameras), pose=cfg.topics.pose, metadata=cfg.topics.metadata)
+
+
+def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, int]:
+    path, corpus, cfg = job
+    size = Path(path).stat().st_size
+    try:
+        log = read_log(path, topic_map(cfg))
+    except LogError as e:
+        return LogWindows([], {}, [Rejection(path, str(e))]), size
+    return make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras)), size
+
+
+def main() -> None:
+    cfg = params().ingest
+    jobs, missing = [], []
+    for corpus, directory in cfg.sources.items():
+        if not Path(directory).is_dir():
+            missing.append(f"{corpus}: {directory}")
+            continue
+        jobs += [(str(p), corpus, cfg) for p in sorted(Path(directory).glob("*.mcap"))]
+    if missing:
+        raise StageError(f"ingest.sources directories not found ({'; '.join(missing)}): run the synth stage "
+                         "(dvc repro synth) or point ingest.sources at your MCAP logs")
+
+    (OUT / "images").mkdir(parents=True, exist_ok=True)
+    writers: dict[str, pq.ParquetWriter] = {}
+    rows, rejections, per_corpus = [], [], {c: {"files": 0, "windows": 0} for c in cfg.sources}
+    n_bytes, start = 0, time.perf_counter()
+    with multiprocessing.get_context("fork").Pool(workers(cfg.workers)) as pool:
+        results = pool.imap(ingest_file, jobs, chunksize=1)
+        for (_, corpus, _), (found, size) in tqdm(zip(jobs, results, strict=True), total=len(jobs),
+                                                    desc="ingest", unit="log"):
+            n_bytes += size
+            if cfg.strict and found.rejections:
+                raise StageError(f"ingest.strict is set and {found.rejections[0].file} was rejected: "
+                                 f"{found.rejections[0].reason}")
+            rejections += found.rejections
+            rows += found.rows
+            per_corpus[corpus]["files"] += 1
+            per_corpus[corpus]["windows"] += len(found.rows)
+            if found.images:
+                if corpus not in writers:
+                    writers[corpus] = pq.ParquetWriter(OUT / "images" / f"{corpus}.parquet", IMAGE_SCHEMA)
+                ids = sorted(found.images)
+                batch = {"image_id": ids, "jpeg": [found.images[i] for i in ids]}
+                writers[corpus].write_table(pa.table(batch, schema=IMAGE_SCHEMA))
+    for writer in writers.values():
+        writer.close()
+    seconds = time.perf_counter() - start
+
+    rejected_files = [r for r in rejections if r.window is None]
+    report = {
+        "files_read": len(jobs),
+        "files_rejected": len(rejected_files),
+        "windows": len(rows),
+        "windows_rejected": len(rejections) - len(rejected_files),
+        "per_corpus": per_corpus,
+        "seconds": round(seconds, 2),
+        "mb_read": round(n_bytes / 1e6, 2),
+        "rejections": [r.__dict__ for r in rejections],
+    }
+    write_json(OUT / "ingest_report.json", report)
+    if not rows:
+        raise StageError(f"no usable windows in {len(jobs)} files; see {OUT / 'ingest_report.json'}")
+    pq.write_table(pa.Table.from_pylist(rows), OUT / "windows.parquet")
+    print(f"ingest: {len(jobs)} files ({report['mb_read']} MB) -> {len(rows)} windows in {seconds:.1f} s; "
+          f"rejected {len(rejected_files)} files and {report['windows_rejected']} windows "
+          f"(reasons in {OUT / 'ingest_report.json'})")
+
+
+if __name__ == "__main__":
+    run(main)

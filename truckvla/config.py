@@ -1,0 +1,262 @@
+"""Typed study configuration: `params.yaml` validated into frozen dataclasses.
+
+`params.yaml` holds one section per stage (the `default` profile) plus `profiles:`, a mapping of
+profile name -> partial overrides of those sections. `profile:` names the active one. Loading
+merges the active profile's overrides into the base sections and validates every key and type;
+errors name the key path, the expected type and what was found.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+PROFILES = ("smoke", "default", "paper")
+
+
+class ParamsError(ValueError):
+    """A params.yaml problem; the message names the key path and the fix."""
+
+
+def _positive(name: str, value: float) -> None:
+    if value <= 0:
+        raise ValueError(f"{name}: must be > 0, got {value!r}")
+
+
+def _non_negative(name: str, value: float) -> None:
+    if value < 0:
+        raise ValueError(f"{name}: must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class CorpusMix:
+    construction: int = 0  # scenarios of the construction-zone family
+    accident: int = 0  # scenarios of the accident-scene family
+    general: int = 0  # scenarios of the general-driving family
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _non_negative(f.name, getattr(self, f.name))
+
+    @property
+    def total(self) -> int:
+        return self.construction + self.accident + self.general
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    enabled: bool  # false when real logs are configured in ingest.sources: writes no files
+    base_seed: int  # root of every scenario's world seed
+    duration_s: float  # logged length of each scenario
+    image_width: int  # camera resolution, pixels
+    image_height: int
+    jpeg_quality: int  # 1-100
+    pose_jitter_s: float  # std of pose timestamp jitter written to the log (exercises ingest interpolation)
+    workers: int  # processes; 0 = one per CPU core
+    car: CorpusMix  # Base pretraining corpus, car ego with the car rig
+    targeted: CorpusMix  # long-tail truck corpus (accident + construction)
+    general: CorpusMix  # general truck driving corpus
+    test: CorpusMix  # held-out truck test corpus, scenario-disjoint from all training corpora
+
+    def __post_init__(self):
+        _positive("duration_s", self.duration_s)
+        _positive("image_width", self.image_width)
+        _positive("image_height", self.image_height)
+        _non_negative("pose_jitter_s", self.pose_jitter_s)
+        _non_negative("workers", self.workers)
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality: must be in 1..100, got {self.jpeg_quality}")
+
+
+@dataclass(frozen=True)
+class TopicsConfig:
+    cameras: dict[str, str]  # camera name (cross_left, front_wide, cross_right, front_tele) -> image topic
+    pose: str  # ego pose topic (foxglove.PoseInFrame)
+    metadata: str  # name of the MCAP metadata record holding the scenario description
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    rate_hz: float  # prediction windows per second of log (the paper evaluates at 1 Hz)
+    history: int  # history poses at 10 Hz ending at t0
+    future: int  # future poses at 0.1 s after t0
+    frame_offsets_s: tuple[float, ...]  # camera frames per window, relative to t0 (nearest at or before)
+    max_gap_s: float  # longest tolerated gap between logged poses, or age of a camera frame
+
+    def __post_init__(self):
+        _positive("rate_hz", self.rate_hz)
+        _positive("history", self.history)
+        _positive("future", self.future)
+        _positive("max_gap_s", self.max_gap_s)
+        if any(o > 0 for o in self.frame_offsets_s):
+            raise ValueError("frame_offsets_s: offsets must be <= 0 (frames at or before t0)")
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    sources: dict[str, str]  # corpus (car, targeted, general, test) -> directory of MCAP files
+    topics: TopicsConfig
+    window: WindowConfig
+    strict: bool  # fail the stage on the first rejected file instead of skipping it
+    workers: int  # processes; 0 = one per CPU core
+
+    def __post_init__(self):
+        missing = {"car", "targeted", "general", "test"} - set(self.sources)
+        if missing:
+            raise ValueError(f"sources: missing corpora {sorted(missing)}")
+        _non_negative("workers", self.workers)
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    seed: int  # seeds the train/val partition and the budget draws
+    val_fraction: float  # share of each training corpus's scenarios held out for validation
+    budgets: tuple[int, ...]  # training-set sizes (scenarios) for the data-efficiency sweep
+    draws: int  # independent subsets per budget
+    sources: tuple[str, ...]  # corpora the budget subsets are drawn from
+
+    def __post_init__(self):
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"val_fraction: must be in (0, 1), got {self.val_fraction}")
+        for b in self.budgets:
+            _positive("budgets", b)
+        _positive("draws", self.draws)
+
+
+@dataclass(frozen=True)
+class Params:
+    profile: Literal["smoke", "default", "paper"]  # the active profile
+    synth: SynthConfig
+    ingest: IngestConfig
+    split: SplitConfig
+
+
+def load_params(path: str | Path = "params.yaml", profile: str | None = None) -> Params:
+    """Read, merge the active profile (the `profile:` key unless given) and validate."""
+    path = Path(path)
+    if not path.is_file():
+        raise ParamsError(f"{path}: not found; run from the repository root or pass the path")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ParamsError(f"{path}: not valid YAML: {e}") from e
+    if not isinstance(raw, dict):
+        raise ParamsError(f"{path}: expected a mapping at the top level")
+    return params_from_dict(raw, profile=profile, source=str(path))
+
+
+def params_from_dict(raw: Mapping[str, Any], profile: str | None = None, source: str = "params") -> Params:
+    raw = dict(raw)
+    profiles = raw.get("profiles") or {}
+    if not isinstance(profiles, dict):
+        raise ParamsError(f"{source}: profiles: expected a mapping of profile name -> overrides")
+    active = profile if profile is not None else raw.get("profile", "default")
+    if active not in PROFILES:
+        raise ParamsError(f"{source}: profile: expected one of {list(PROFILES)}, got {active!r}")
+    for name in profiles:
+        if name not in PROFILES:
+            raise ParamsError(f"{source}: profiles.{name}: unknown profile (known: {list(PROFILES)})")
+    overrides = profiles.get(active) or {}
+    base = {k: v for k, v in raw.items() if k not in ("profile", "profiles")}
+    _check_override_keys(overrides, base, f"profiles.{active}", source)
+    merged = _deep_merge(base, overrides)
+    merged["profile"] = active
+    return _build(Params, merged, "", source)
+
+
+def _check_override_keys(over: Any, base: Any, path: str, source: str) -> None:
+    if not isinstance(over, dict):
+        return
+    if not isinstance(base, dict):
+        raise ParamsError(f"{source}: {path}: overrides a value that is not a section")
+    for key, value in over.items():
+        if key not in base:
+            raise ParamsError(f"{source}: {path}.{key}: unknown key (known: {sorted(base)})")
+        if f"{path}.{key}".endswith("ingest.sources"):
+            raise ParamsError(f"{source}: {path}.{key}: dvc.yaml reads ingest.sources as stage deps, "
+                              "so it cannot vary by profile; set it in the base `ingest:` section")
+        if isinstance(value, dict) and isinstance(base[key], dict):
+            _check_override_keys(value, base[key], f"{path}.{key}", source)
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _build(tp: Any, value: Any, path: str, source: str) -> Any:
+    where = f"{source}: {path or '<top>'}"
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ParamsError(f"{where}: expected a mapping ({tp.__name__}), got {type(value).__name__}")
+        hints = typing.get_type_hints(tp)
+        fields = {f.name: f for f in dataclasses.fields(tp)}
+        unknown = set(value) - set(fields)
+        if unknown:
+            key = sorted(unknown)[0]
+            raise ParamsError(f"{source}: {_join(path, key)}: unknown key (known: {sorted(fields)})")
+        kwargs = {}
+        for name, f in fields.items():
+            if name not in value:
+                if f.default is not dataclasses.MISSING:
+                    continue
+                expected = _type_name(hints[name])
+                raise ParamsError(f"{source}: {_join(path, name)}: missing (expected {expected})")
+            kwargs[name] = _build(hints[name], value[name], _join(path, name), source)
+        try:
+            return tp(**kwargs)
+        except ValueError as e:
+            raise ParamsError(f"{source}: {_join(path, str(e))}") from None
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise ParamsError(f"{where}: expected one of {list(typing.get_args(tp))}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _build(inner, value, path, source)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ParamsError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        (inner, _ellipsis) = typing.get_args(tp)
+        return tuple(_build(inner, v, f"{path}[{i}]", source) for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ParamsError(f"{where}: expected a mapping, got {type(value).__name__} {value!r}")
+        key_tp, val_tp = typing.get_args(tp)
+        return {_build(key_tp, k, path, source): _build(val_tp, v, _join(path, str(k)), source)
+                for k, v in value.items()}
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParamsError(f"{where}: expected float, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp in (int, str, bool):
+        if not isinstance(value, tp) or (tp is int and isinstance(value, bool)):
+            raise ParamsError(f"{where}: expected {tp.__name__}, got {type(value).__name__} {value!r}")
+        return value
+    raise TypeError(f"unsupported params type {tp!r} at {path}")
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key

@@ -1,0 +1,146 @@
+"""Prediction windows cut from one decoded log.
+
+A window at time t0 holds the ego's 16 history poses (t0-1.5 s .. t0) and 64 future poses
+(t0+0.1 .. t0+6.4 s) on an exact 0.1 s grid, in the t0 vehicle-control-point frame (x forward,
+y left, yaw counter-clockwise, yaw continuous from 0), plus references to 4 frames per camera at
+t0 + frame_offsets_s (the latest frame at or before each instant).
+
+Logged pose stamps jitter, so poses are interpolated onto the grid: positions linearly, rotation
+by slerp. For the planar (yaw-only) rotation a vehicle pose carries, slerp between two yaws is
+exactly linear interpolation of the unwrapped yaw, which is what is done here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from truckvla.config import WindowConfig
+from truckvla.world.types import CAMERAS
+
+POSE_DT = 0.1  # the action space's pose step, seconds
+JITTER_TOLERANCE_S = 1e-3  # a frame stamped this much after its instant still counts as "at" it
+
+
+@dataclass(frozen=True)
+class Rejection:
+    file: str
+    reason: str  # names the topic / field and what to fix
+    window: str | None = None  # None when the whole file is rejected
+
+
+@dataclass(frozen=True)
+class LogWindows:
+    rows: list[dict]  # one per accepted window (see window_row for the columns)
+    images: dict[str, bytes]  # image id -> JPEG bytes, only the frames some window references
+    rejections: list[Rejection]
+
+
+def window_times(pose_t: np.ndarray, spec: WindowConfig) -> np.ndarray:
+    """t0 values on a 1/rate_hz grid whose history and future fit inside the logged poses."""
+    tol = POSE_DT / 2
+    history_span = (spec.history - 1) * POSE_DT
+    future_span = spec.future * POSE_DT
+    first = np.ceil((pose_t[0] - tol + history_span) / POSE_DT - 1e-6) * POSE_DT
+    last = pose_t[-1] + tol - future_span
+    if last < first:
+        return np.zeros(0)
+    return first + np.arange(int(np.floor((last - first) * spec.rate_hz + 1e-6)) + 1) / spec.rate_hz
+
+
+def interpolate_poses(pose_t: np.ndarray, pose: np.ndarray, query_t: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) at query_t; linear extrapolation past the ends (callers keep it within POSE_DT/2)."""
+    yaw = np.unwrap(pose[:, 2])
+    out = np.empty((len(query_t), 3))
+    idx = np.clip(np.searchsorted(pose_t, query_t) - 1, 0, len(pose_t) - 2)
+    w = (query_t - pose_t[idx]) / (pose_t[idx + 1] - pose_t[idx])
+    for col, values in enumerate((pose[:, 0], pose[:, 1], yaw)):
+        out[:, col] = values[idx] + w * (values[idx + 1] - values[idx])
+    return out
+
+
+def to_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """World poses -> the frame of `origin` (x forward, y left); yaw relative, continuous."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    dx, dy = poses[:, 0] - origin[0], poses[:, 1] - origin[1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, poses[:, 2] - origin[2]], axis=1)
+
+
+def _max_gap_in(pose_t: np.ndarray, start: float, end: float) -> float:
+    lo = max(np.searchsorted(pose_t, start, side="right") - 1, 0)
+    hi = min(np.searchsorted(pose_t, end, side="left"), len(pose_t) - 1)
+    return float(np.max(np.diff(pose_t[lo : hi + 1]))) if hi > lo else 0.0
+
+
+def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -> LogWindows:
+    """Cut every window of a RawLog (see truckvla.logs.mcap_reader); bad windows become Rejections.
+
+    `topics` maps camera name -> topic, used only to name the topic in rejection reasons.
+    """
+    meta = log.metadata
+    scenario_id = meta["scenario_id"]
+    file = str(log.path)
+    rows, images, rejections = [], {}, []
+    decodable: dict[str, bool] = {}
+    offsets = np.arange(-(spec.history - 1), spec.future + 1) * POSE_DT
+    for t0 in window_times(log.pose_t, spec):
+        window_id = f"{scenario_id}@{t0:.1f}"
+        gap = _max_gap_in(log.pose_t, t0 + offsets[0], t0 + offsets[-1])
+        if gap > spec.max_gap_s:
+            rejections.append(Rejection(file, f"pose topic has a {gap:.2f} s gap (max_gap_s "
+                                        f"{spec.max_gap_s})", window_id))
+            continue
+        image_ids, problem = _camera_frames(log, t0, spec, scenario_id, topics, decodable)
+        if problem:
+            rejections.append(Rejection(file, problem, window_id))
+            continue
+        poses = to_frame(interpolate_poses(log.pose_t, log.pose, t0 + offsets), _pose_at(log, t0))
+        rows.append(window_row(window_id, corpus, meta, file, t0, poses, spec, image_ids))
+        for image_id in image_ids:
+            camera, index = image_id.split("/")[-2:]
+            images[image_id] = log.camera_jpeg[camera][int(index)]
+    return LogWindows(rows, images, rejections)
+
+
+def _pose_at(log, t0: float) -> np.ndarray:
+    return interpolate_poses(log.pose_t, log.pose, np.array([t0]))[0]
+
+
+def _camera_frames(log, t0, spec, scenario_id, topics, decodable) -> tuple[list[str], str | None]:
+    """Image ids of the window's frames (camera-major), or the reason there are none."""
+    image_ids: list[str] = []
+    for camera in CAMERAS:
+        stamps = log.camera_t[camera]
+        for offset in spec.frame_offsets_s:
+            target = t0 + offset
+            i = int(np.searchsorted(stamps, target + JITTER_TOLERANCE_S, side="right")) - 1
+            if i < 0 or target - stamps[i] > spec.max_gap_s:
+                return [], (f"{topics[camera]}: no frame within max_gap_s {spec.max_gap_s} s at or "
+                            f"before t={target:.2f} s")
+            image_id = f"{scenario_id}/{camera}/{i:05d}"
+            jpeg = log.camera_jpeg[camera][i]
+            if image_id not in decodable:
+                pixels = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                decodable[image_id] = pixels is not None
+            if not decodable[image_id]:
+                return [], f"{topics[camera]}: frame {i} at t={stamps[i]:.2f} s is not a decodable JPEG"
+            image_ids.append(image_id)
+    return image_ids, None
+
+
+def window_row(window_id, corpus, meta, file, t0, poses, spec: WindowConfig, image_ids) -> dict:
+    history, future = poses[: spec.history], poses[spec.history :]
+    return {
+        "window_id": window_id,
+        "scenario_id": meta["scenario_id"],
+        "corpus": corpus,
+        "family": meta.get("family", "unknown"),
+        "vehicle": meta.get("vehicle", "unknown"),
+        "source_file": file,
+        "t0": float(t0),
+        "history": history.astype(np.float32).ravel().tolist(),  # 16 x (x, y, yaw), row-major
+        "future": future.astype(np.float32).ravel().tolist(),  # 64 x (x, y, yaw), row-major
+        "image_ids": image_ids,  # camera-major: CAMERAS order, then frame_offsets_s order
+    }
