@@ -25,19 +25,22 @@ heading 0 and speed v0::
 ``trajectory_to_actions`` ("T", training targets only) inverts it by regularized least squares:
 
 1. yaw: unwrap the future yaw after th0 = 0 and smooth it (3rd-difference penalty);
-2. speed: fit v1..v64 to the trapezoid model  v[i] u[i] + v[i+1] u[i+1] = 2 (p[i+1] - p[i]) / dt,
-   u = (cos th, sin th), with v0 fixed (3rd-difference penalty, tiny ridge);
+2. speed: fit v1..v64 to the trapezoid model  p[i+1] - p[i] = dt/2 (v[i] u[i] + v[i+1] u[i+1]),
+   u = (cos th, sin th), with v0 fixed; the residuals are on the positions the model integrates to
+   (the right weighting for white pose noise); 3rd-difference penalty, tiny ridge;
 3. acceleration: the smoothed dv/dt (2nd-difference penalty);
 4. curvature: fit dth[i] = k[i] s[i], s[i] = v[i] dt + a[i] dt^2 / 2, where v is the speed D will
    rebuild from (v0, a). The data weight is s^2, so a stopped vehicle (s ~ 0) gives no evidence and
    its curvature is set by the 1st/2nd-difference penalties (toward its neighbours) and the ridge
    (toward 0): there is no division, hence no blow-up at standstill.
 
-``estimate_v0`` is step 2 over the 16 history poses with no speed fixed (a stronger penalty, so a
-few centimetres of pose noise move v0 by a few cm/s), read at t0.
+``estimate_v0`` is step 2 over the 16 history poses with no speed fixed and a free position offset,
+read at t0. Its 2nd/3rd-difference penalties are stronger: 2 cm of white pose noise gives ~0.1 m/s
+standard deviation, at the price of a few cm/s of lag when the acceleration changes inside the
+history. T absorbs a v0 error in its first accelerations, so D(T(Y, v0), v0) stays close to Y either way.
 
-The fixed parts of the systems (penalty matrices and the two constant smoothers) are built once per
-dtype/device and cached; the per-trajectory systems are solved batched with a Cholesky factorization.
+The fixed matrices (penalties, trapezoid weights, the two constant smoothers) are built once per
+device and cached; the per-trajectory systems are solved batched with a Cholesky factorization.
 T and ``estimate_v0`` compute in float64 and return the input dtype; D runs in the input dtype.
 """
 
@@ -45,6 +48,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -98,11 +102,12 @@ class ActionNorm:
 
 NATIVE_NORM = ActionNorm()
 
-# Regularization weights, in per-step units (each penalty is weight * ||D_n x||^2 with D_n the n-th
-# difference matrix; the data terms have weight ~1 per equation, s_i^2 for the curvature).
+# Regularization weights: each penalty is weight * ||D_n x||^2 with D_n the n-th difference matrix
+# over the per-step sequence. Data terms: (th - th_raw)^2 for yaw, |p - p_model|^2 / dt^2 for speed,
+# (a - dv/dt)^2 for acceleration, (k s - dth)^2 for curvature.
 _YAW_W3, _YAW_RIDGE = 1.0, 1e-8
 _SPEED_W3, _SPEED_RIDGE = 300.0, 1e-8
-_HIST_SPEED_W2, _HIST_SPEED_W3, _HIST_SPEED_RIDGE = 30.0, 10.0, 1e-6
+_HIST_SPEED_W2, _HIST_SPEED_W3, _HIST_SPEED_RIDGE = 30.0, 10.0, 1e-8
 _HIST_YAW_W3 = 1.0
 _ACCEL_W2, _ACCEL_RIDGE = 1.0, 1e-8
 _CURV_W1, _CURV_W2, _CURV_RIDGE = 1e-4, 10.0, 1e-4
@@ -126,8 +131,9 @@ def _check_finite(t: Tensor, name: str, event_dims: int) -> None:
     else:
         first = tuple(int(i) for i in torch.nonzero(bad)[0])
         where = f"at batch index {first[0] if len(first) == 1 else first}"
+    verb = "contain" if name.endswith("s") else "contains"
     raise ValueError(
-        f"{name} contain NaN/Inf {where}; {n_bad} of {max(bad.numel(), 1)} batch entries are non-finite. "
+        f"{name} {verb} NaN/Inf {where}; {n_bad} of {max(bad.numel(), 1)} batch entries are non-finite. "
         "Drop or repair those windows before converting."
     )
 
@@ -161,48 +167,52 @@ def _penalty(n: int, w1: float = 0.0, w2: float = 0.0, w3: float = 0.0, ridge: f
 
 
 def _trapezoid_weights(n_v: int, free_offset: bool) -> Tensor:
-    """wmat (n_poses, n_v) with p_j / dt = sum_i wmat[j, i] v_i u_i under the trapezoid model.
+    """wmat (n_poses, n_v) such that p_j / dt = sum_i wmat[j, i] v_i u_i under the trapezoid model.
 
     Future (free_offset=False): poses j = 1..n_v-1 after the fixed origin p_0 = 0.
     History (free_offset=True): poses j = 0..n_v-1 with an unknown offset, removed by centring.
     """
-    j = torch.arange(n_v, dtype=torch.float64).unsqueeze(-1)
-    i = torch.arange(n_v, dtype=torch.float64)
+    j = torch.arange(n_v).unsqueeze(-1)
+    i = torch.arange(n_v)
     w = 0.5 * ((i < j).double() + ((i >= 1) & (i <= j)).double())
     return w - w.mean(0) if free_offset else w[1:]
 
 
-def _eye(n: int) -> Tensor:
-    return torch.eye(n, dtype=torch.float64)
+class _Fixed(NamedTuple):
+    yaw_smoother: Tensor  # (64, 64): smoothed future yaw = raw @ M^T (th0 = 0 fixed)
+    speed_w: Tensor  # (64, 65) trapezoid weights of the future, unknowns [v0, v1..v64]
+    speed_gram: Tensor  # (65, 65) speed_w^T speed_w
+    speed_penalty: Tensor  # (65, 65)
+    accel_smoother: Tensor  # (64, 64): a = (dv/dt) @ M^T
+    curv_penalty: Tensor  # (64, 64)
+    hist_yaw_smoother: Tensor  # (16, 16)
+    hist_w: Tensor  # (16, 16) centred trapezoid weights of the history
+    hist_gram: Tensor  # (16, 16)
+    hist_penalty: Tensor  # (16, 16)
 
 
-_BUILDERS = {
-    # th[1:] = argmin |th - th_raw|^2 + w3 |D3 [0, th]|^2 + ridge |th|^2   (th0 = 0 fixed)
-    "yaw_smoother": lambda: torch.linalg.inv(
-        _eye(N_FUTURE) + _penalty(N_FUTURE + 1, w3=_YAW_W3)[1:, 1:] + _YAW_RIDGE * _eye(N_FUTURE)
-    ),
-    "hist_yaw_smoother": lambda: torch.linalg.inv(
-        _eye(N_HISTORY) + _penalty(N_HISTORY, w3=_HIST_YAW_W3, ridge=_YAW_RIDGE)
-    ),
-    "accel_smoother": lambda: torch.linalg.inv(
-        _eye(N_FUTURE) + _penalty(N_FUTURE, w2=_ACCEL_W2, ridge=_ACCEL_RIDGE)
-    ),
-    "speed_w": lambda: _trapezoid_weights(N_FUTURE + 1, free_offset=False),
-    "speed_gram": lambda: _fixed("speed_w", torch.device("cpu")).T @ _fixed("speed_w", torch.device("cpu")),
-    "speed_penalty": lambda: _penalty(N_FUTURE + 1, w3=_SPEED_W3, ridge=_SPEED_RIDGE),  # [v0, v1..v64]
-    "hist_w": lambda: _trapezoid_weights(N_HISTORY, free_offset=True),
-    "hist_gram": lambda: _fixed("hist_w", torch.device("cpu")).T @ _fixed("hist_w", torch.device("cpu")),
-    "hist_speed_penalty": lambda: _penalty(
-        N_HISTORY, w2=_HIST_SPEED_W2, w3=_HIST_SPEED_W3, ridge=_HIST_SPEED_RIDGE
-    ),
-    "curv_penalty": lambda: _penalty(N_FUTURE, w1=_CURV_W1, w2=_CURV_W2, ridge=_CURV_RIDGE),
-}
-
-
-@functools.lru_cache(maxsize=64)
-def _fixed(name: str, device: torch.device) -> Tensor:
-    """Fixed float64 matrices, built once per device."""
-    return _BUILDERS[name]().to(device)
+@functools.lru_cache(maxsize=8)
+def _fixed(device: torch.device) -> _Fixed:
+    """The fixed matrices, built once per device (everything is solved in float64)."""
+    n, h = N_FUTURE, N_HISTORY
+    eye = functools.partial(torch.eye, dtype=torch.float64)
+    # th[1:] = argmin |th - th_raw|^2 + w3 |D3 [0, th]|^2 + ridge |th|^2
+    yaw = torch.linalg.inv(eye(n) + _penalty(n + 1, w3=_YAW_W3)[1:, 1:] + _YAW_RIDGE * eye(n))
+    speed_w = _trapezoid_weights(n + 1, free_offset=False)
+    hist_w = _trapezoid_weights(h, free_offset=True)
+    mats = _Fixed(
+        yaw_smoother=yaw,
+        speed_w=speed_w,
+        speed_gram=speed_w.T @ speed_w,
+        speed_penalty=_penalty(n + 1, w3=_SPEED_W3, ridge=_SPEED_RIDGE),
+        accel_smoother=torch.linalg.inv(eye(n) + _penalty(n, w2=_ACCEL_W2, ridge=_ACCEL_RIDGE)),
+        curv_penalty=_penalty(n, w1=_CURV_W1, w2=_CURV_W2, ridge=_CURV_RIDGE),
+        hist_yaw_smoother=torch.linalg.inv(eye(h) + _penalty(h, w3=_HIST_YAW_W3, ridge=_YAW_RIDGE)),
+        hist_w=hist_w,
+        hist_gram=hist_w.T @ hist_w,
+        hist_penalty=_penalty(h, w2=_HIST_SPEED_W2, w3=_HIST_SPEED_W3, ridge=_HIST_SPEED_RIDGE),
+    )
+    return _Fixed(*(m.to(device) for m in mats))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -221,18 +231,19 @@ def _unwrap(yaw: Tensor, start: Tensor | None = None) -> Tensor:
     return out if start is None else out[..., 1:]
 
 
-def _trapezoid_normal(xy: Tensor, th: Tensor, gram: Tensor, wmat: Tensor, penalty: Tensor) -> tuple[Tensor, Tensor]:
-    """Normal equations of the trapezoid speed model fitted to the poses themselves.
+def _trapezoid_normal(
+    xy: Tensor, th: Tensor, wmat: Tensor, gram: Tensor, penalty: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Normal equations (lhs (..., n_v, n_v), rhs (..., n_v)) of the trapezoid speed fit.
 
-    Model: p_{j+1} - p_j = dt/2 (v_j u_j + v_{j+1} u_{j+1}), u = (cos th, sin th), so each position is
-    a linear function of the speeds: p_j / dt = sum_i wmat[j, i] v_i u_i (+ a free offset for the
-    history, removed by centring wmat). Residuals on positions (not on differences) are the right
-    weighting for white pose noise. lhs_ii' = cos(th_i - th_i') gram_ii' + penalty, gram = wmat^T wmat.
+    Model: p_{j+1} - p_j = dt/2 (v_j u_j + v_{j+1} u_{j+1}), u = (cos th, sin th); each position is
+    then linear in the speeds, p_j / dt = sum_i wmat[j, i] v_i u_i. The residuals are taken on the
+    positions xy (..., n_poses, 2) rather than on their differences: the right weighting for white
+    pose noise. lhs[i, i'] = cos(th_i - th_i') gram[i, i'] + penalty[i, i'].
     """
-    c, s = th.cos(), th.sin()
-    lhs = (c.unsqueeze(-1) * c.unsqueeze(-2) + s.unsqueeze(-1) * s.unsqueeze(-2)) * gram + penalty
-    proj = (xy / DT).transpose(-1, -2) @ wmat  # (..., 2, n_v)
-    rhs = c * proj[..., 0, :] + s * proj[..., 1, :]
+    u = torch.stack((th.cos(), th.sin()), -1)  # (..., n_v, 2)
+    lhs = torch.addcmul(penalty, u @ u.transpose(-1, -2), gram)
+    rhs = ((wmat.T @ xy) * u).sum(-1) / DT
     return lhs, rhs
 
 
@@ -254,13 +265,12 @@ def estimate_v0(history: Tensor) -> Tensor:
     """
     _check_shape(history, "history poses", (N_HISTORY, 3))
     _check_finite(history, "history poses", 2)
-    h = history.to(torch.float64)
-    th = _fixed("hist_yaw_smoother", h.device) @ _unwrap(h[..., 2]).unsqueeze(-1)
-    dev = h.device
-    lhs, rhs = _trapezoid_normal(
-        h[..., :2], th.squeeze(-1), _fixed("hist_gram", dev), _fixed("hist_w", dev), _fixed("hist_speed_penalty", dev)
-    )
-    return _spd_solve(lhs, rhs)[..., -1].to(history.dtype)
+    with torch.no_grad():
+        h = history.to(torch.float64)
+        m = _fixed(h.device)
+        th = _unwrap(h[..., 2]) @ m.hist_yaw_smoother.T
+        lhs, rhs = _trapezoid_normal(h[..., :2], th, m.hist_w, m.hist_gram, m.hist_penalty)
+        return _spd_solve(lhs, rhs)[..., -1].to(history.dtype)
 
 
 def trajectory_to_actions(future: Tensor, v0: Tensor | float, norm: ActionNorm = NATIVE_NORM) -> Tensor:
@@ -278,26 +288,24 @@ def trajectory_to_actions(future: Tensor, v0: Tensor | float, norm: ActionNorm =
         lead = torch.broadcast_shapes(f.shape[:-2], v0.shape)
         f = f.expand(*lead, N_FUTURE, 3)
         v0d = v0.to(torch.float64).expand(lead)
-        dev = f.device
+        m = _fixed(f.device)
 
         # 1. yaw, unwrapped after th0 = 0, smoothed with th0 fixed.
         th_raw = _unwrap(f[..., 2], torch.zeros_like(v0d))
-        th = torch.cat((torch.zeros_like(v0d).unsqueeze(-1), th_raw @ _fixed("yaw_smoother", dev).T), -1)
+        th = torch.cat((torch.zeros_like(v0d).unsqueeze(-1), th_raw @ m.yaw_smoother.T), -1)
 
         # 2. speeds v1..v64 of the trapezoid model, v0 fixed (moved to the right-hand side).
-        lhs, rhs = _trapezoid_normal(
-            f[..., :2], th, _fixed("speed_gram", dev), _fixed("speed_w", dev), _fixed("speed_penalty", dev)
-        )
+        lhs, rhs = _trapezoid_normal(f[..., :2], th, m.speed_w, m.speed_gram, m.speed_penalty)
         rhs = rhs[..., 1:] - lhs[..., 1:, 0] * v0d.unsqueeze(-1)
         v = torch.cat((v0d.unsqueeze(-1), _spd_solve(lhs[..., 1:, 1:], rhs)), -1)  # (..., 65)
 
         # 3. acceleration = smoothed dv/dt.
-        a = (v.diff(dim=-1) / DT) @ _fixed("accel_smoother", dev).T  # (..., 64)
+        a = (v.diff(dim=-1) / DT) @ m.accel_smoother.T  # (..., 64)
 
         # 4. curvature from dth = k s, s from the speed D rebuilds out of (v0, a).
         v_d = torch.cat((v0d.unsqueeze(-1), v0d.unsqueeze(-1) + (a * DT).cumsum(-1)), -1)
         s = v_d[..., :-1] * DT + a * (0.5 * DT * DT)
-        k = _spd_solve(torch.diag_embed(s * s) + _fixed("curv_penalty", dev), s * th.diff(dim=-1))
+        k = _spd_solve(torch.diag_embed(s * s) + m.curv_penalty, s * th.diff(dim=-1))
 
         return norm.normalize(a, k).to(future.dtype)
 
