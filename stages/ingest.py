@@ -18,11 +18,11 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
-from truckvla.logs.mcap_reader import LogError, read_log
-from truckvla.logs.topics import TopicMap
 
 from stages.common import StageError, params, run, workers, write_json
 from truckvla.config import IngestConfig
+from truckvla.logs.mcap_reader import LogError, read_log
+from truckvla.logs.topics import TopicMap
 from truckvla.logs.windows import LogWindows, Rejection, make_windows
 
 OUT = Path("data/windows")
@@ -30,17 +30,20 @@ IMAGE_SCHEMA = pa.schema([("image_id", pa.string()), ("jpeg", pa.binary())])
 
 
 def topic_map(cfg: IngestConfig) -> TopicMap:
-    return TopicMap(cameras=dict(cfg.topics.cameras), pose=cfg.topics.pose, metadata=cfg.topics.metadata)
+    return TopicMap(cameras=dict(cfg.topics.cameras), pose=cfg.topics.pose, metadata=cfg.topics.metadata,
+                    scene=None)
 
 
-def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, int]:
+def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[str], int]:
+    """One log -> its windows, the reader's warnings (e.g. a truncated tail), and its size in bytes."""
     path, corpus, cfg = job
     size = Path(path).stat().st_size
     try:
-        log = read_log(path, topic_map(cfg))
+        log = read_log(path, topic_map(cfg), read_scene=False)
     except LogError as e:
-        return LogWindows([], {}, [Rejection(path, str(e))]), size
-    return make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras)), size
+        return LogWindows([], {}, [Rejection(path, str(e))]), [], size
+    warnings = [f"{path}: {w}" for w in log.warnings]
+    return make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras)), warnings, size
 
 
 def main() -> None:
@@ -57,17 +60,18 @@ def main() -> None:
 
     (OUT / "images").mkdir(parents=True, exist_ok=True)
     writers: dict[str, pq.ParquetWriter] = {}
-    rows, rejections, per_corpus = [], [], {c: {"files": 0, "windows": 0} for c in cfg.sources}
+    rows, rejections, warnings = [], [], []
+    per_corpus = {c: {"files": 0, "windows": 0} for c in cfg.sources}
     n_bytes, start = 0, time.perf_counter()
     with multiprocessing.get_context("fork").Pool(workers(cfg.workers)) as pool:
-        results = pool.imap(ingest_file, jobs, chunksize=1)
-        for (_, corpus, _), (found, size) in tqdm(zip(jobs, results, strict=True), total=len(jobs),
-                                                    desc="ingest", unit="log"):
+        results = tqdm(pool.imap(ingest_file, jobs, chunksize=1), total=len(jobs), desc="ingest", unit="log")
+        for (_, corpus, _), (found, file_warnings, size) in zip(jobs, results, strict=True):
             n_bytes += size
             if cfg.strict and found.rejections:
                 raise StageError(f"ingest.strict is set and {found.rejections[0].file} was rejected: "
                                  f"{found.rejections[0].reason}")
             rejections += found.rejections
+            warnings += file_warnings
             rows += found.rows
             per_corpus[corpus]["files"] += 1
             per_corpus[corpus]["windows"] += len(found.rows)
@@ -91,6 +95,7 @@ def main() -> None:
         "seconds": round(seconds, 2),
         "mb_read": round(n_bytes / 1e6, 2),
         "rejections": [r.__dict__ for r in rejections],
+        "warnings": warnings,
     }
     write_json(OUT / "ingest_report.json", report)
     if not rows:

@@ -12,11 +12,18 @@ with one affine transform over all vertices, clipped at the near plane (Sutherla
 whole batch at once), projected, and filled. Prisms are drawn far to near (painter's algorithm); the
 visible faces of one convex prism never overlap, so sorting prisms (not faces) is enough.
 
-Speed: a 128x96 image with JPEG encoding costs well under 1 ms on one core (`bench/render.py`).
+Object conventions (from `truckvla.world.types`): a StaticObject's and an Actor's (x, y) is the
+centre of its footprint on the ground, yaw its heading, size (length along yaw, width, height).
+Flashing lights are lit when floor(t / 0.5) is even (emergency light bars alternate their red and
+blue halves). The own semitrailer is drawn from `Drive.trailer_yaw` and the kingpin geometry of
+`CameraRig.truck`; a NaN trailer yaw (a car) draws none.
+
+Speed: a 128x96 image with JPEG encoding costs ~0.6 ms on one core (`bench/render.py`).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import weakref
 from dataclasses import dataclass, field
@@ -31,11 +38,13 @@ NEAR = 0.25  # near clipping plane, metres
 SHIFT = 4  # sub-pixel bits passed to OpenCV's polygon fill
 _SCALE = float(1 << SHIFT)
 _COORD_LIMIT = float(2**31 // (1 << SHIFT) // 4)
+_MIN_PIXELS = 0.3  # prisms whose bounding sphere projects smaller than this (radius, px) are skipped
 
 # Road samples relative to the ego's arc length: dense near, sparse far (all quads are planar, so
 # the spacing only has to follow the curvature; radius >= 300 m keeps the chord error tiny).
-_ROAD_OFFSETS = np.concatenate([np.arange(-120.0, 60.0, 10.0), np.arange(60.0, 200.0, 20.0),
-                                np.arange(200.0, 451.0, 50.0)])
+_ROAD_OFFSETS = np.concatenate(
+    [np.arange(-120.0, 60.0, 10.0), np.arange(60.0, 200.0, 20.0), np.arange(200.0, 451.0, 50.0)]
+)
 _DASH_PERIOD = 12.19  # 40 ft: 10 ft dash + 30 ft gap (MUTCD broken line)
 _DASH_LENGTH = 3.05
 _LINE_WIDTH = 0.15
@@ -113,10 +122,20 @@ class CameraSpec:
         return self.cy - self.fy * math.tan(math.radians(self.pitch_deg))
 
     def to_dict(self) -> dict:
-        return {"hfov_deg": self.hfov_deg, "x": self.x, "y": self.y, "z": self.z,
-                "yaw_deg": self.yaw_deg, "pitch_deg": self.pitch_deg, "width": self.width,
-                "height": self.height, "fx": round(self.fx, 4), "fy": round(self.fy, 4),
-                "cx": self.cx, "cy": self.cy}
+        return {
+            "hfov_deg": self.hfov_deg,
+            "x": self.x,
+            "y": self.y,
+            "z": self.z,
+            "yaw_deg": self.yaw_deg,
+            "pitch_deg": self.pitch_deg,
+            "width": self.width,
+            "height": self.height,
+            "fx": round(self.fx, 4),
+            "fy": round(self.fy, 4),
+            "cx": self.cx,
+            "cy": self.cy,
+        }
 
 
 @dataclass(frozen=True)
@@ -129,8 +148,16 @@ class CameraRig:
     truck: TruckGeometry = field(default_factory=TruckGeometry)  # own trailer geometry
 
     @classmethod
-    def for_vehicle(cls, vehicle: str, *, width: int = 128, height: int = 96, jpeg_quality: int = 85,
-                    truck: TruckGeometry | None = None, car: CarGeometry | None = None) -> CameraRig:
+    def for_vehicle(
+        cls,
+        vehicle: str,
+        *,
+        width: int = 128,
+        height: int = 96,
+        jpeg_quality: int = 85,
+        truck: TruckGeometry | None = None,
+        car: CarGeometry | None = None,
+    ) -> CameraRig:
         """Default rig. Truck: cameras ~2.7 m high at the cab; car: ~1.5 m at the windscreen.
 
         The cross cameras look back over the shoulder (yaw 130 deg, 120 deg HFOV, so 70-190 deg
@@ -164,9 +191,7 @@ class CameraRig:
         raise KeyError(name)
 
     def to_metadata(self) -> dict[str, str]:
-        """MCAP metadata (all strings): one JSON-ish entry per camera."""
-        import json
-
+        """MCAP metadata (all strings): one JSON entry per camera."""
         out = {"vehicle": self.vehicle, "jpeg_quality": str(self.jpeg_quality)}
         out.update({c.name: json.dumps(c.to_dict(), sort_keys=True) for c in self.cameras})
         return out
@@ -183,28 +208,34 @@ class _Prisms:
 
     verts: np.ndarray  # (n, 8, 3)
     color: np.ndarray  # (n, 3) float BGR, lit colour
-    flash: np.ndarray  # (n,) int8: 0 steady, 1 lit on even half-periods, 2 lit on odd ones
+    flash: np.ndarray  # (n,) int8: 0 steady, 1 lit on even half-periods, 2 on odd ones, 3 never lit
     glow: np.ndarray  # (n,) bool: draw a halo when lit
     owner: np.ndarray  # (n,) int: index of the owning actor (actors only), else -1
 
     @staticmethod
     def empty() -> _Prisms:
-        return _Prisms(np.zeros((0, 8, 3)), np.zeros((0, 3)), np.zeros(0, np.int8), np.zeros(0, bool),
-                       np.zeros(0, int))
+        return _Prisms(
+            np.zeros((0, 8, 3)), np.zeros((0, 3)), np.zeros(0, np.int8), np.zeros(0, bool), np.zeros(0, int)
+        )
 
     @staticmethod
     def concat(parts: list[_Prisms]) -> _Prisms:
         parts = [p for p in parts if len(p.verts)]
         if not parts:
             return _Prisms.empty()
-        return _Prisms(*(np.concatenate([getattr(p, k) for p in parts])
-                         for k in ("verts", "color", "flash", "glow", "owner")))
+        return _Prisms(
+            *(
+                np.concatenate([getattr(p, k) for p in parts])
+                for k in ("verts", "color", "flash", "glow", "owner")
+            )
+        )
 
 
 def _prism_verts(x, y, yaw, length, width, z0, z1, top_scale) -> np.ndarray:
     """(n, 8, 3) vertices of prisms centred at (x, y) with heading yaw."""
     x, y, yaw, length, width, z0, z1, top_scale = np.broadcast_arrays(
-        *(np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, y, yaw, length, width, z0, z1, top_scale)))
+        *(np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, y, yaw, length, width, z0, z1, top_scale))
+    )
     n = x.shape[0]
     loc = np.empty((n, 8, 2))
     loc[:, :4] = _CORNERS[None] * np.stack([length, width], -1)[:, None]
@@ -223,7 +254,7 @@ def _prism_verts(x, y, yaw, length, width, z0, z1, top_scale) -> np.ndarray:
 _Part = tuple[float, float, float, float, float, float, float, tuple, int, bool]
 
 
-def _static_parts(obj: StaticObject, lit_steady: bool) -> list[_Part]:
+def _static_parts(obj: StaticObject) -> list[_Part]:
     col = tuple(obj.color)
     flash = 1 if obj.flashing else 0
     dark = (34, 34, 34)
@@ -233,18 +264,24 @@ def _static_parts(obj: StaticObject, lit_steady: bool) -> list[_Part]:
         return [(0, 0, 0, 1, 1, 1, 0.18, col, 0, False)]
     if k == "barrel":
         white = (235, 235, 235)
-        return [(0, 0, 0, 0.55, 1, 1, 0.95, col, 0, False), (0, 0, 0.55, 0.72, 0.95, 0.95, 1.0, white, 0, False),
-                (0, 0, 0.72, 1, 0.95, 0.95, 0.92, col, 0, False)]
+        return [
+            (0, 0, 0, 0.55, 1, 1, 0.95, col, 0, False),
+            (0, 0, 0.55, 0.72, 0.95, 0.95, 1.0, white, 0, False),
+            (0, 0, 0.72, 1, 0.95, 0.95, 0.92, col, 0, False),
+        ]
     if k == "flare":
-        return [(0, 0, 0, 1, 1, 1, 1.0, col, flash, obj.flashing or lit_steady)]
+        return [(0, 0, 0, 1, 1, 1, 1.0, col, flash, True)]  # a burning flare always glows
     if k == "sign":
         return [(0, 0, 0, 0.55, 0.08, 0.08, 1.0, grey, 0, False), (0, 0, 0.55, 1, 1, 1, 1.0, col, 0, False)]
     if k == "arrow_board":
         thin_l = obj.size[0] <= obj.size[1]
         lamp_l, lamp_w = (1.15, 0.8) if thin_l else (0.8, 1.15)
-        return [(0, 0, 0, 0.3, 1, 1, 1.0, grey, 0, False), (0, 0, 0.3, 0.52, 0.1, 0.1, 1.0, grey, 0, False),
-                (0, 0, 0.52, 1, 1, 1, 1.0, dark, 0, False),
-                (0, 0, 0.6, 0.94, lamp_l, lamp_w, 1.0, col, flash, True)]
+        return [
+            (0, 0, 0, 0.3, 1, 1, 1.0, grey, 0, False),
+            (0, 0, 0.3, 0.52, 0.1, 0.1, 1.0, grey, 0, False),
+            (0, 0, 0.52, 1, 1, 1, 1.0, dark, 0, False),
+            (0, 0, 0.6, 0.94, lamp_l, lamp_w, 1.0, col, flash, True),
+        ]
     if k == "barrier":
         return [(0, 0, 0, 1, 1, 1, 0.55, col, 0, False)]
     return [(0, 0, 0, 1, 1, 1, 1.0, col, flash, obj.flashing)]
@@ -256,27 +293,47 @@ def _actor_parts(actor: Actor) -> list[_Part]:
     dark = (38, 38, 40)
     length = actor.size[0]
     k = actor.kind
+    wheels = (0, 0, 0, 0.24, 0.8, 0.97, 1.0, dark, 0, False)
     if k in ("car", "stopped_car"):
-        return [(0, 0, 0.08, 0.55, 1, 1, 1.0, col, 0, False),
-                (-0.06, 0, 0.55, 1, 0.52, 0.9, 0.82, glass, 0, False)]
+        parts = [
+            wheels,
+            (0, 0, 0.17, 0.55, 1, 1, 1.0, col, 0, False),
+            (-0.06, 0, 0.55, 1, 0.52, 0.9, 0.82, glass, 0, False),
+        ]
+        if actor.flashing:  # hazard lights at the four corners
+            amber = (0, 165, 255)
+            parts += [
+                (sx * 0.49, sy * 0.38, 0.36, 0.5, 0.04, 0.18, 1.0, amber, 1, True)
+                for sx in (-1, 1)
+                for sy in (-1, 1)
+            ]
+        return parts
     if k == "emergency":
         flash = 1 if actor.flashing else 3  # 3: never lit
-        return [(0, 0, 0.08, 0.58, 1, 1, 1.0, col, 0, False),
-                (-0.05, 0, 0.58, 0.88, 0.55, 0.9, 0.85, glass, 0, False),
-                (-0.02, 0.22, 0.88, 1, 0.1, 0.42, 1.0, (40, 40, 235), flash, True),
-                (-0.02, -0.22, 0.88, 1, 0.1, 0.42, 1.0, (235, 90, 30), 2 if actor.flashing else 3, True)]
+        return [
+            wheels,
+            (0, 0, 0.15, 0.58, 1, 1, 1.0, col, 0, False),
+            (-0.05, 0, 0.58, 0.88, 0.55, 0.9, 0.85, glass, 0, False),
+            (-0.02, 0.22, 0.88, 1, 0.1, 0.42, 1.0, (40, 40, 235), flash, True),
+            (-0.02, -0.22, 0.88, 1, 0.1, 0.42, 1.0, (235, 90, 30), 2 if actor.flashing else 3, True),
+        ]
     if k == "truck":
         cab = min(6.0, 0.35 * length) / length
         gap = 0.5 / length
         trailer = 1 - cab - gap
         cab_col = tuple(int(0.75 * c) for c in col)
-        return [(0.5 - cab / 2, 0, 0.1, 0.8, cab, 1, 0.9, cab_col, 0, False),
-                (-0.5 + trailer / 2, 0, 0.28, 1, trailer, 1, 1.0, col, 0, False),
-                (-0.5 + 0.12, 0, 0.02, 0.28, 0.2, 0.92, 1.0, dark, 0, False)]
+        return [
+            (0.5 - cab / 2, 0, 0.1, 0.8, cab, 1, 0.9, cab_col, 0, False),
+            (-0.5 + trailer / 2, 0, 0.28, 1, trailer, 1, 1.0, col, 0, False),
+            (-0.5 + 0.12, 0, 0.02, 0.28, 0.2, 0.92, 1.0, dark, 0, False),
+        ]
     if k == "pedestrian":
         skin = (140, 170, 205)
-        return [(0, 0, 0, 0.5, 0.7, 0.7, 1.0, (70, 50, 45), 0, False),
-                (0, 0, 0.5, 0.86, 1, 1, 0.9, col, 0, False), (0, 0, 0.86, 1, 0.5, 0.5, 1.0, skin, 0, False)]
+        return [
+            (0, 0, 0, 0.5, 0.7, 0.7, 1.0, (70, 50, 45), 0, False),
+            (0, 0, 0.5, 0.86, 1, 1, 0.9, col, 0, False),
+            (0, 0, 0.86, 1, 0.5, 0.5, 1.0, skin, 0, False),
+        ]
     return [(0, 0, 0, 1, 1, 1, 1.0, col, 0, False)]
 
 
@@ -285,11 +342,23 @@ def _parts_to_prisms(parts: list[_Part], size, x: float, y: float, yaw: float, o
     p = np.array([[a[0], a[1], a[2], a[3], a[4], a[5], a[6]] for a in parts], dtype=float)
     c, s = math.cos(yaw), math.sin(yaw)
     dx, dy = p[:, 0] * length, p[:, 1] * width
-    verts = _prism_verts(x + c * dx - s * dy, y + s * dx + c * dy, yaw, p[:, 4] * length, p[:, 5] * width,
-                         p[:, 2] * height, p[:, 3] * height, p[:, 6])
-    return _Prisms(verts, np.array([a[7] for a in parts], dtype=float),
-                   np.array([a[8] for a in parts], dtype=np.int8), np.array([a[9] for a in parts], dtype=bool),
-                   np.full(len(parts), owner))
+    verts = _prism_verts(
+        x + c * dx - s * dy,
+        y + s * dx + c * dy,
+        yaw,
+        p[:, 4] * length,
+        p[:, 5] * width,
+        p[:, 2] * height,
+        p[:, 3] * height,
+        p[:, 6],
+    )
+    return _Prisms(
+        verts,
+        np.array([a[7] for a in parts], dtype=float),
+        np.array([a[8] for a in parts], dtype=np.int8),
+        np.array([a[9] for a in parts], dtype=bool),
+        np.full(len(parts), owner),
+    )
 
 
 def _trailer_prisms(g: TruckGeometry, ego: np.ndarray, trailer_yaw: float) -> _Prisms:
@@ -299,12 +368,18 @@ def _trailer_prisms(g: TruckGeometry, ego: np.ndarray, trailer_yaw: float) -> _P
     c, s = math.cos(trailer_yaw), math.sin(trailer_yaw)
     front = g.trailer_front_overhang
     mid = front - g.trailer_length / 2
-    box = _prism_verts(kx + c * mid, ky + s * mid, trailer_yaw, g.trailer_length, g.width, 1.25,
-                       g.trailer_height, 1.0)
+    box = _prism_verts(
+        kx + c * mid, ky + s * mid, trailer_yaw, g.trailer_length, g.width, 1.25, g.trailer_height, 1.0
+    )
     axle = -g.trailer_wheelbase
     bogie = _prism_verts(kx + c * axle, ky + s * axle, trailer_yaw, 3.2, g.width * 0.94, 0.0, 1.25, 1.0)
-    return _Prisms(np.concatenate([box, bogie]), np.array([[232.0, 232.0, 228.0], [40.0, 40.0, 42.0]]),
-                   np.zeros(2, np.int8), np.zeros(2, bool), np.full(2, -2))
+    return _Prisms(
+        np.concatenate([box, bogie]),
+        np.array([[232.0, 232.0, 228.0], [40.0, 40.0, 42.0]]),
+        np.zeros(2, np.int8),
+        np.zeros(2, bool),
+        np.full(2, -2),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -312,18 +387,18 @@ def _trailer_prisms(g: TruckGeometry, ego: np.ndarray, trailer_yaw: float) -> _P
 # ---------------------------------------------------------------------------------------------
 
 
-def _ego_arclength(road: Road, xy: np.ndarray) -> np.ndarray:
+def road_arclength(road: Road, xy: np.ndarray) -> np.ndarray:
     """Arc length of the reference-line point nearest to each xy (projected onto the local tangent)."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     out = np.empty(len(xy))
     step = max(1, 2_000_000 // max(1, len(road.s)))
     for a in range(0, len(xy), step):
-        p = xy[a:a + step]
+        p = xy[a : a + step]
         d2 = ((p[:, None, :] - road.xy[None, :, :]) ** 2).sum(-1)
         k = np.argmin(d2, axis=1)
         h = road.heading[k]
         along = (p[:, 0] - road.xy[k, 0]) * np.cos(h) + (p[:, 1] - road.xy[k, 1]) * np.sin(h)
-        out[a:a + step] = road.s[k] + along
+        out[a : a + step] = road.s[k] + along
     return np.where(np.isfinite(out), out, road.s[0])
 
 
@@ -334,41 +409,31 @@ def clip_near(poly: np.ndarray, near: float = NEAR) -> tuple[np.ndarray, np.ndar
     """Clip a batch of convex polygons (n, k, 3) in camera coordinates at the plane z = near.
 
     Returns (clipped, kept): `kept` (n,) marks the polygons not wholly behind the plane; `clipped`
-    holds those, in order, with k vertices when none needed clipping, otherwise k + 1 vertices each
-    (a convex polygon cut by a plane gains at most one vertex; shorter ones repeat their last vertex,
-    which leaves the filled area unchanged).
+    holds those, in order: unchanged (k vertices) when nothing needed clipping, otherwise as 2k
+    vertices, each edge's clipped segment in turn (Sutherland-Hodgman for one plane, branch-free).
+    An edge wholly behind the plane contributes two copies of the polygon's exit point, so every
+    polygon has the same vertex count; repeated vertices leave the filled area unchanged.
     """
     n, k, _ = poly.shape
     z = poly[..., 2]
     if n == 0 or z.min() >= near:
         return poly, np.ones(n, dtype=bool)
     inside = z >= near
-    n_in = inside.sum(1)
-    kept = n_in > 0
+    kept = inside.any(1)
     if not kept.all():
-        poly, inside, n_in = poly[kept], inside[kept], n_in[kept]
-    out = np.concatenate([poly, poly[:, -1:]], axis=1)
-    part = np.nonzero(n_in < k)[0]
-    if len(part):
-        m = len(part)
-        nxt = _NEXT[k] if k in _NEXT else np.roll(np.arange(k), -1)
-        p, ins = poly[part], inside[part]
-        q, inq = p[:, nxt], ins[:, nxt]
-        cross = ins != inq
-        pz, dz = p[..., 2], q[..., 2] - p[..., 2]
-        t = np.where(cross, (near - pz) / np.where(cross, dz, 1.0), 0.0)
-        cut = p + t[..., None] * (q - p)
-        cut[..., 2] = near
-        cand = np.stack([p, cut], axis=2).reshape(m, 2 * k, 3)
-        mask = np.stack([ins, cross], axis=2).reshape(m, 2 * k)
-        pos = np.minimum(np.cumsum(mask, axis=1) - 1, k)
-        rr, cc = np.nonzero(mask)
-        res = np.empty((m, k + 1, 3))
-        res[rr, pos[rr, cc]] = cand[rr, cc]
-        last = np.minimum(mask.sum(1), k + 1) - 1
-        fill = np.minimum(np.arange(k + 1)[None], last[:, None])
-        out[part] = res[np.arange(m)[:, None], fill]
-    return out, kept
+        poly, inside, z = poly[kept], inside[kept], z[kept]
+    nxt = _NEXT[k] if k in _NEXT else np.roll(np.arange(k), -1)
+    q, inq = poly[:, nxt], inside[:, nxt]
+    cross = inside != inq
+    dz = z[:, nxt] - z
+    t = (near - z) / np.where(cross, dz, 1.0)
+    cut = poly + t[..., None] * (q - poly)
+    cut[..., 2] = near
+    exit_pt = cut[np.arange(len(poly)), np.argmax(inside & ~inq, axis=1)][:, None]  # (m, 1, 3)
+    filler = np.where(cross[..., None], cut, exit_pt)
+    start = np.where(inside[..., None], poly, filler)
+    end = np.where(inq[..., None], q, filler)
+    return np.stack([start, end], axis=2).reshape(len(poly), 2 * k, 3), kept
 
 
 def _project(cam_pts: np.ndarray, spec: CameraSpec) -> np.ndarray:
@@ -452,16 +517,29 @@ class DriveRenderer:
         self.rig = rig
         road = drive.road
         self._ego = np.asarray(drive.ego, dtype=float)
-        self._trailer_yaw = (np.full(len(drive.t), np.nan) if drive.trailer_yaw is None
-                             else np.asarray(drive.trailer_yaw, dtype=float))
-        self._s_ego = _ego_arclength(road, self._ego[:, :2])
+        self._trailer_yaw = (
+            np.full(len(drive.t), np.nan)
+            if drive.trailer_yaw is None
+            else np.asarray(drive.trailer_yaw, dtype=float)
+        )
+        self._s_ego = road_arclength(road, self._ego[:, :2])
         lo, hi = float(road.s[0]), float(road.s[-1])
         width = road.n_lanes * road.lane_width
         # Ground strips (paved area, travel lanes, right edge line, left edge line) as d pairs, sampled
         # once on a global arc-length grid; a frame picks grid rows (dense near the ego, sparse far).
         lw = _LINE_WIDTH
-        strip_d = np.array([-road.shoulder_right, width + road.shoulder_left, 0.0, width,
-                            0.06, 0.06 + lw, width - 0.06 - lw, width - 0.06])
+        strip_d = np.array(
+            [
+                -road.shoulder_right,
+                width + road.shoulder_left,
+                0.0,
+                width,
+                0.06,
+                0.06 + lw,
+                width - 0.06 - lw,
+                width - 0.06,
+            ]
+        )
         s_grid = np.append(np.arange(lo, hi, _GRID_STEP), hi)
         gx, gy, _ = road.to_world(s_grid[:, None], strip_d[None, :])
         self._grid = np.stack([gx, gy], -1).reshape(len(s_grid), 4, 2, 2)  # (G, strip, side, xy)
@@ -480,10 +558,12 @@ class DriveRenderer:
             self._dash_s = np.repeat(ss, len(lane_d))
         else:
             self._dashes, self._dash_s = np.zeros((0, 4, 2)), np.zeros(0)
-        statics = [_parts_to_prisms(_static_parts(o, True), o.size, o.x, o.y, o.yaw, -1) for o in drive.statics]
+        statics = [_parts_to_prisms(_static_parts(o), o.size, o.x, o.y, o.yaw, -1) for o in drive.statics]
         self._statics = _Solids.build(_Prisms.concat(statics))
         # Actor models in the actor's own frame (centre of the footprint at the origin, heading +x).
-        local = [_parts_to_prisms(_actor_parts(a), a.size, 0.0, 0.0, 0.0, j) for j, a in enumerate(drive.actors)]
+        local = [
+            _parts_to_prisms(_actor_parts(a), a.size, 0.0, 0.0, 0.0, j) for j, a in enumerate(drive.actors)
+        ]
         self._actor_local = _Prisms.concat(local)
         self._actor_size = np.array([a.size for a in drive.actors], dtype=float).reshape(-1, 3)
         n = len(drive.t)
@@ -495,8 +575,15 @@ class DriveRenderer:
         for spec in rig.cameras:
             hh = math.atan(spec.width / 2.0 / spec.fx)
             vh = math.atan(spec.height / 2.0 / spec.fy)
-            self._cams.append((spec, spec.rotation, np.array([spec.x, spec.y, spec.z]), _background(spec),
-                               (math.cos(hh), math.sin(hh), math.cos(vh), math.sin(vh))))
+            self._cams.append(
+                (
+                    spec,
+                    spec.rotation,
+                    np.array([spec.x, spec.y, spec.z]),
+                    _background(spec),
+                    (math.cos(hh), math.sin(hh), math.cos(vh), math.sin(vh)),
+                )
+            )
         self._range = max(c.max_range for c in rig.cameras)
 
     # -- per-frame world geometry (shared by all cameras) --------------------------------------
@@ -517,8 +604,13 @@ class DriveRenderer:
         dashes = self._dashes[d0:d1]
         shadows = self._shadows(i)
         parts = [quads[0], quads[1], quads[2], dashes, quads[3], shadows]
-        groups = [(n, SHOULDER), (n, ASPHALT), (n + len(dashes), WHITE_LINE), (n, YELLOW_LINE),
-                  (len(shadows), SHADOW)]
+        groups = [
+            (n, SHOULDER),
+            (n, ASPHALT),
+            (n + len(dashes), WHITE_LINE),
+            (n, YELLOW_LINE),
+            (len(shadows), SHADOW),
+        ]
         q2 = np.concatenate(parts)
         q3 = np.zeros(q2.shape[:2] + (3,))
         q3[..., :2] = q2
@@ -533,8 +625,9 @@ class DriveRenderer:
             ok &= (poses[:, 0] - ex) ** 2 + (poses[:, 1] - ey) ** 2 < self._range**2
             if ok.any():
                 sz = self._actor_size[ok]
-                v = _prism_verts(poses[ok, 0], poses[ok, 1], poses[ok, 2], sz[:, 0] + 0.3, sz[:, 1] + 0.3,
-                                 0.0, 0.0, 1.0)
+                v = _prism_verts(
+                    poses[ok, 0], poses[ok, 1], poses[ok, 2], sz[:, 0] + 0.3, sz[:, 1] + 0.3, 0.0, 0.0, 1.0
+                )
                 parts.append(v[:, :4, :2])
         ty = self._trailer_yaw[i]
         if np.isfinite(ty):
@@ -542,8 +635,16 @@ class DriveRenderer:
             e = self._ego[i]
             kx, ky = e[0] + g.kingpin_offset * math.cos(e[2]), e[1] + g.kingpin_offset * math.sin(e[2])
             mid = g.trailer_front_overhang - g.trailer_length / 2
-            v = _prism_verts(kx + mid * math.cos(ty), ky + mid * math.sin(ty), ty, g.trailer_length + 0.2,
-                             g.width + 0.2, 0.0, 0.0, 1.0)
+            v = _prism_verts(
+                kx + mid * math.cos(ty),
+                ky + mid * math.sin(ty),
+                ty,
+                g.trailer_length + 0.2,
+                g.width + 0.2,
+                0.0,
+                0.0,
+                1.0,
+            )
             parts.append(v[:, :4, :2])
         return np.concatenate(parts) if parts else np.zeros((0, 4, 2))
 
@@ -617,7 +718,7 @@ class DriveRenderer:
         a = 0
         for cnt, (_, colour) in zip(counts.tolist(), groups, strict=True):
             if cnt:
-                cv2.fillPoly(img, pts[a:a + cnt], colour, cv2.LINE_8, SHIFT)
+                cv2.fillPoly(img, pts[a : a + cnt], colour, cv2.LINE_8, SHIFT)
             a += cnt
 
     @staticmethod
@@ -629,7 +730,13 @@ class DriveRenderer:
         r = so.radius
         x, y, z = c[:, 0], c[:, 1], c[:, 2]
         keep = (dist < spec.max_range) & (z + r >= NEAR)
-        keep &= (x * ch - z * sh <= r) & (-x * ch - z * sh <= r) & (y * cv_ - z * sv <= r) & (-y * cv_ - z * sv <= r)
+        keep &= (r * spec.fx >= _MIN_PIXELS * np.maximum(z, NEAR)) | glow
+        keep &= (
+            (x * ch - z * sh <= r)
+            & (-x * ch - z * sh <= r)
+            & (y * cv_ - z * sv <= r)
+            & (-y * cv_ - z * sv <= r)
+        )
         idx = np.nonzero(keep)[0]
         if not len(idx):
             return
@@ -658,8 +765,10 @@ class DriveRenderer:
             if inside.any():
                 g = g[inside]
                 cols = (color[idx[g]] * 0.6 + 255 * 0.4).round().astype(int).tolist()
-                halos = [((int(round(a * _SCALE)), int(round(bb * _SCALE))), int(round(rr * _SCALE)), col)
-                         for a, bb, rr, col in zip(u[inside], w[inside], rad[inside], cols, strict=True)]
+                halos = [
+                    ((int(round(a * _SCALE)), int(round(bb * _SCALE))), int(round(rr * _SCALE)), col)
+                    for a, bb, rr, col in zip(u[inside], w[inside], rad[inside], cols, strict=True)
+                ]
                 depth = np.concatenate([depth, dist[g] - 1e-3])
         order = np.argsort(-depth, kind="stable").tolist()
         fill = cv2.fillConvexPoly

@@ -74,54 +74,55 @@ class EgoView:
     b: float
 
 
-def leaders(q, lane_q, s, front, rear, v, occ):
-    """Nearest vehicle ahead of each querier q that occupies lane lane_q: (gap, v_leader)."""
-    n_lanes = occ.shape[1]
-    valid = (lane_q >= 0) & (lane_q < n_lanes)
-    mask = occ[:, np.clip(lane_q, 0, n_lanes - 1)].T & (s[None, :] > s[q, None]) & valid[:, None]
-    mask[np.arange(len(q)), q] = False
-    gap = np.where(mask, rear[None, :] - front[q, None], np.inf)
-    j = gap.argmin(1)
-    g = gap[np.arange(len(q)), j]
-    return g, np.where(np.isfinite(g), v[j], v[q]), np.where(np.isfinite(g), j, -1)
-
-
-def followers(q, lane_q, s, front, rear, occ):
-    """Nearest vehicle behind each querier in lane lane_q: (gap, index or -1)."""
-    n_lanes = occ.shape[1]
-    valid = (lane_q >= 0) & (lane_q < n_lanes)
-    mask = occ[:, np.clip(lane_q, 0, n_lanes - 1)].T & (s[None, :] < s[q, None]) & valid[:, None]
-    mask[np.arange(len(q)), q] = False
-    gap = np.where(mask, rear[q, None] - front[None, :], np.inf)
-    j = gap.argmin(1)
-    g = gap[np.arange(len(q)), j]
-    return g, np.where(np.isfinite(g), j, -1)
+def _nearest(mask, gap):
+    """Per row: the smallest gap where mask holds (inf if none) and its column."""
+    g = np.where(mask, gap, np.inf)
+    j = g.argmin(1)
+    return g[np.arange(len(g)), j], j
 
 
 class Traffic:
-    """IDM/MOBIL traffic. `blocked(lanes, s)` says where a lane is closed (see scenarios.Scenario)."""
+    """IDM/MOBIL traffic on a road with `n_lanes` lanes of `lane_width`.
 
-    def __init__(self, init: TrafficInit, n_lanes: int, v_profile, kappa_ahead, ds, blocked, obstacles):
+    Profiles are sampled every `ds` metres of arc length: `shift` (lane-centre shift), `v_profile`
+    (speed traffic may drive, limits and scenes anticipated), `kappa_ahead` (sharpest curvature
+    in the next stretch). `closed` lists (lane mask, s_lo, s_hi) where lanes may not be entered;
+    `obstacles` lists (lane mask, s) where a lane ends (a stopped "leader" for IDM)."""
+
+    def __init__(self, init: TrafficInit, n_lanes, lane_width, shift, v_profile, kappa_ahead, ds, closed, obstacles):
         self.p = init
-        self.n = len(init.s)
-        self.n_lanes = n_lanes
+        self.n = n = len(init.s)
+        self.n_lanes, self.w, self.ds = n_lanes, lane_width, ds
+        self.shift, self.v_profile, self.kappa_ahead = shift, v_profile, kappa_ahead
+        self.closed, self.obstacles = closed, obstacles
         self.s = init.s.astype(float).copy()
         self.v = init.v.astype(float).copy()
         self.lane = init.lane.astype(int).copy()
         self.tgt = self.lane.copy()
-        self.prog = np.zeros(self.n)
-        self.acc = np.zeros(self.n)
-        self.cooldown = np.zeros(self.n)
+        self.prog = np.zeros(n)
+        self.acc = np.zeros(n)
+        self.cooldown = np.zeros(n)
         self.cut_done = ~np.isfinite(init.cut_t)
         self.half = 0.5 * init.size[:, 0]
-        self.v_profile, self.kappa_ahead, self.ds = v_profile, kappa_ahead, ds
-        self.blocked = blocked  # (lanes (K,), s (K,)) -> bool (K,)
-        self.obstacles = obstacles  # list of (lanes tuple, s_start): stopped "leaders" at closures
         self.truck = np.array([k == "truck" for k in init.kind], dtype=bool)
         self.tick = 0
+        self.rows = np.arange(n)
+        # the ego's row is appended at index n
+        self._S, self._F, self._R, self._V = (np.zeros(n + 1) for _ in range(4))
+        self.d = self._lateral()
 
     def _idx(self, s):
-        return np.clip((s / self.ds).astype(int), 0, len(self.v_profile) - 1)
+        return np.minimum((np.maximum(s, 0.0) / self.ds).astype(int), len(self.v_profile) - 1)
+
+    def _lateral(self):
+        q = smoothstep5(self.prog)
+        return self.w * (self.lane + 0.5 + (self.tgt - self.lane) * q) + self.shift[self._idx(self.s)]
+
+    def blocked(self, lanes, s):
+        out = np.zeros(len(lanes), dtype=bool)
+        for mask, s_lo, s_hi in self.closed:
+            out |= mask[lanes] & (s > s_lo) & (s < s_hi)
+        return out
 
     def desired_speed(self, t):
         p = self.p
@@ -131,41 +132,32 @@ class Traffic:
         scripted = np.where(t >= p.slow_t, np.maximum(p.slow_v, v0 - p.slow_b * (t - p.slow_t)), np.inf)
         return np.minimum(v0, scripted)
 
-    def _arrays(self, ego: EgoView):
-        s = np.append(self.s, ego.s)
-        front = np.append(self.s + self.half, ego.front)
-        rear = np.append(self.s - self.half, ego.rear)
-        v = np.append(self.v, ego.v)
-        occ = np.zeros((self.n + 1, self.n_lanes), dtype=bool)
-        r = np.arange(self.n)
-        occ[r, self.lane] = True
-        occ[r, self.tgt] = True
-        occ[self.n] = ego.lanes
-        return s, front, rear, v, occ
-
-    def _own_gap(self, q, s, front, rear, v, occ):
-        g1, v1, _ = leaders(q, self.lane, s, front, rear, v, occ)
-        g2, v2, _ = leaders(q, self.tgt, s, front, rear, v, occ)
-        gap, vl = np.where(g2 < g1, g2, g1), np.where(g2 < g1, v2, v1)
-        for lanes, s_obs in self.obstacles:
-            ahead = (self.s < s_obs) & (np.isin(self.lane, lanes) | np.isin(self.tgt, lanes))
-            g_obs = np.where(ahead, s_obs - front[q], np.inf)
-            vl = np.where(g_obs < gap, 0.0, vl)
-            gap = np.minimum(gap, g_obs)
-        return gap, vl
-
     def step(self, t: float, dt: float, ego: EgoView) -> None:
         if self.n == 0:
             return
-        p = self.p
-        s, front, rear, v, occ = self._arrays(ego)
-        q = np.arange(self.n)
-        gap, vl = self._own_gap(q, s, front, rear, v, occ)
+        p, n, r = self.p, self.n, self.rows
+        S, F, R, V = self._S, self._F, self._R, self._V
+        S[:n], F[:n], R[:n], V[:n] = self.s, self.s + self.half, self.s - self.half, self.v
+        S[n], F[n], R[n], V[n] = ego.s, ego.front, ego.rear, ego.v
+        occ = np.zeros((self.n_lanes, n + 1), dtype=bool)  # lane x vehicle
+        occ[self.lane, r] = True
+        occ[self.tgt, r] = True
+        occ[:, n] = ego.lanes
+        ahead = S[None, :] > self.s[:, None]
+        behind = S[None, :] < self.s[:, None]
+        lead_gap = R[None, :] - F[:n, None]
+        lag_gap = R[:n, None] - F[None, :]
+        gap, j = _nearest((occ[self.lane] | occ[self.tgt]) & ahead, lead_gap)
+        vl = np.where(np.isfinite(gap), V[j], self.v)
+        for mask, s_obs in self.obstacles:
+            g_obs = np.where((self.s < s_obs) & (mask[self.lane] | mask[self.tgt]), s_obs - F[:n], np.inf)
+            vl = np.where(g_obs < gap, 0.0, vl)
+            gap = np.minimum(gap, g_obs)
         v0 = self.desired_speed(t)
         acc = idm_accel(self.v, v0, gap, self.v - vl, p.T, p.a, p.b, p.s0)
-        self.acc = np.clip(acc, -p.b_max, p.a)
+        self.acc = np.minimum(np.maximum(acc, -p.b_max), p.a)
         if self.tick % MOBIL_EVERY == 0:
-            self._mobil(t, s, front, rear, v, occ, v0, ego)
+            self._mobil(t, occ, ahead, behind, lead_gap, lag_gap, v0, ego)
         self.tick += 1
         self.v = np.maximum(self.v + self.acc * dt, 0.0)
         self.s = self.s + self.v * dt
@@ -175,53 +167,44 @@ class Traffic:
         self.lane = np.where(done, self.tgt, self.lane)
         self.prog[done] = 0.0
         self.cooldown = np.maximum(self.cooldown - dt, 0.0)
+        self.d = self._lateral()
 
-    def _mobil(self, t, s, front, rear, v, occ, v0, ego: EgoView) -> None:
-        p = self.p
-        q = np.arange(self.n)
+    def _mobil(self, t, occ, ahead, behind, lead_gap, lag_gap, v0, ego: EgoView) -> None:
+        p, n = self.p, self.n
+        V = self._V
         # the ego's own IDM parameters stand in when it is the new follower
-        T = np.append(p.T, ego.T)
-        a = np.append(p.a, ego.a)
-        b = np.append(p.b, ego.b)
+        T, a, b = np.append(p.T, ego.T), np.append(p.a, ego.a), np.append(p.b, ego.b)
         s0 = np.append(p.s0, 4.0)
         acc_all = np.append(self.acc, ego.acc)
         v0_all = np.append(v0, ego.v + 5.0)
         free = (self.tgt == self.lane) & (self.cooldown <= 0.0)
         forced = ~self.cut_done & (t >= p.cut_t)
-        best_gain, best_dir = np.full(self.n, -np.inf), np.zeros(self.n, dtype=int)
+        best_gain, best_dir = np.full(n, -np.inf), np.zeros(n, dtype=int)
         for direction in (-1, 1):
             new = self.lane + direction
-            ok = free & (new >= 0) & (new < self.n_lanes)
-            ok &= ~self.blocked(np.clip(new, 0, self.n_lanes - 1), self.s)
+            newc = np.clip(new, 0, self.n_lanes - 1)
+            ok = free & (new >= 0) & (new < self.n_lanes) & ~self.blocked(newc, self.s)
             if self.n_lanes >= 3:  # trucks keep out of the leftmost lane on 3+ lane freeways
                 ok &= ~(self.truck & (new == self.n_lanes - 1))
-            g_lead, v_lead, _ = leaders(q, new, s, front, rear, v, occ)
-            g_fol, j = followers(q, new, s, front, rear, occ)
+            g_lead, jl = _nearest(occ[newc] & ahead, lead_gap)
+            v_lead = np.where(np.isfinite(g_lead), V[jl], self.v)
+            g_fol, jf = _nearest(occ[newc] & behind, lag_gap)
+            has_fol = np.isfinite(g_fol)
             a_new = idm_accel(self.v, v0, g_lead, self.v - v_lead, p.T, p.a, p.b, p.s0)
-            jj = np.where(j >= 0, j, 0)
-            a_fol_new = np.where(
-                j >= 0, idm_accel(v[jj], v0_all[jj], g_fol, v[jj] - self.v, T[jj], a[jj], b[jj], s0[jj]), 0.0
-            )
-            a_fol_old = np.where(j >= 0, acc_all[jj], 0.0)
-            ego_behind = j == self.n
+            vf = V[jf]
+            a_fol_new = np.where(has_fol, idm_accel(vf, v0_all[jf], g_fol, vf - self.v, T[jf], a[jf], b[jf], s0[jf]), 0.0)
+            a_fol_old = np.where(has_fol, acc_all[jf], 0.0)
+            ego_behind = has_fol & (jf == n)
             safe = (a_fol_new > np.where(ego_behind, -1.0, -2.0)) & (g_lead > p.s0 + 0.3 * self.v)
-            safe &= g_fol > np.where(ego_behind, 5.0 + 0.8 * ego.v, p.s0 + 0.3 * v[jj])
+            safe &= ~has_fol | (g_fol > np.where(ego_behind, 5.0 + 0.8 * ego.v, p.s0[np.minimum(jf, n - 1)] + 0.3 * vf))
             bias = np.where(self.truck, 0.4, 0.15) * direction  # keep right: moving left costs
             gain = a_new - self.acc + p.polite * (a_fol_new - a_fol_old) - 0.2 - bias
             gain = np.where(forced & (direction == p.cut_dir), np.inf, gain)
             gain = np.where(ok & safe, gain, -np.inf)
             better = gain > best_gain
             best_gain, best_dir = np.where(better, gain, best_gain), np.where(better, direction, best_dir)
-        best_gain[best_gain <= 0.0] = -np.inf
-        if np.isfinite(best_gain).any() or np.isposinf(best_gain).any():
-            i = int(np.argmax(best_gain))  # one start per decision tick keeps changes from colliding
-            if best_gain[i] > 0.0:
-                self.tgt[i] = self.lane[i] + best_dir[i]
-                self.cooldown[i] = 4.0 + p.t_lc[i]
-                self.cut_done[i] |= best_dir[i] == p.cut_dir[i]
-
-    def lateral(self, lane_center) -> np.ndarray:
-        """Lateral offset d of every vehicle: lane_center(lane, s) -> d."""
-        d0 = lane_center(self.lane, self.s)
-        d1 = lane_center(self.tgt, self.s)
-        return d0 + (d1 - d0) * smoothstep5(self.prog)
+        i = int(np.argmax(best_gain))  # one start per decision tick keeps changes from colliding
+        if best_gain[i] > 0.0:
+            self.tgt[i] = self.lane[i] + best_dir[i]
+            self.cooldown[i] = 4.0 + p.t_lc[i]
+            self.cut_done[i] |= best_dir[i] == p.cut_dir[i]
