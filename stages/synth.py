@@ -1,8 +1,10 @@
 """DVC stage `synth`: the embedded default's drive logs -> data/raw/synth/<corpus>/<scenario>.mcap.
 
 Each scenario is simulated, rendered by its vehicle's camera rig and written as one MCAP log,
-in parallel over processes. Everything derives from `synth.base_seed`, so the same params give the
-same logs. With `synth.enabled: false` (real logs configured) it writes only empty directories.
+in parallel over processes. `world_validation.json/.png` beside the logs measure what separates the
+truck from the car in the generated drives (lane-change duration, braking, clearance, off-tracking).
+Everything derives from `synth.base_seed`, so the same params give the same logs. With
+`synth.enabled: false` (real logs configured) it writes only empty directories.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from truckvla.logs.mcap_writer import write_drive_mcap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
-from truckvla.world.types import ScenarioSpec
+from truckvla.world.types import Drive, ScenarioSpec
+from truckvla.world.validation import plot_world_validation, world_validation
 
 OUT = Path("data/raw/synth")
 CORPORA = {"car": "car", "targeted": "truck", "general": "truck", "test": "truck"}  # corpus -> ego vehicle
@@ -34,15 +37,16 @@ def corpus_specs(cfg: SynthConfig) -> dict[str, list[ScenarioSpec]]:
     }
 
 
-def synth_one(job: tuple[ScenarioSpec, str, SynthConfig]) -> tuple[str, int, int]:
+def synth_one(job: tuple[ScenarioSpec, str, SynthConfig]) -> tuple[int, int, Drive]:
+    """Simulate, render and write one scenario -> (log bytes, images rendered, the drive)."""
     spec, path, cfg = job
     drive = simulate(spec)
     rig = CameraRig.for_vehicle(spec.vehicle, width=cfg.image_width, height=cfg.image_height,
                                 jpeg_quality=cfg.jpeg_quality)
     images = render_drive_jpeg(drive, rig)
-    write_drive_mcap(drive, images, path, pose_jitter_s=cfg.pose_jitter_s,
+    write_drive_mcap(drive, images, path, pose_jitter_s=cfg.pose_jitter_s, rig=rig,
                      rng=np.random.default_rng([spec.seed, 1]))
-    return path, Path(path).stat().st_size, sum(len(v) for v in images.values())
+    return Path(path).stat().st_size, sum(len(v) for v in images.values()), drive
 
 
 def main() -> None:
@@ -56,13 +60,17 @@ def main() -> None:
     specs = corpus_specs(cfg)
     jobs = [(spec, str(OUT / corpus / f"{spec.scenario_id}.mcap"), cfg)
             for corpus, corpus_specs_ in specs.items() for spec in corpus_specs_]
-    start, sizes, images = time.perf_counter(), [], 0
+    start, sizes, images, drives = time.perf_counter(), [], 0, []
     with multiprocessing.get_context("fork").Pool(workers(cfg.workers)) as pool:
-        for _, size, n_images in tqdm(pool.imap_unordered(synth_one, jobs), total=len(jobs), desc="synth",
-                                      unit="scenario"):
+        for size, n_images, drive in tqdm(pool.imap_unordered(synth_one, jobs), total=len(jobs), desc="synth",
+                                          unit="scenario"):
             sizes.append(size)
             images += n_images
+            drives.append(drive)
     seconds = time.perf_counter() - start
+    validation = world_validation(drives)
+    write_json(OUT / "world_validation.json", validation)
+    plot_world_validation(validation, OUT / "world_validation.png")
     write_json(OUT / "synth_report.json", {
         "scenarios": {corpus: len(s) for corpus, s in specs.items()},
         "images": images,

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from truckvla.world.road import DS, MPH
-from truckvla.world.scenarios import Scenario, closure_band
-from truckvla.world.traffic import EgoView, Traffic, idm_accel
+from truckvla.world.scenarios import Scenario
+from truckvla.world.traffic import EgoView, Traffic, acc_accel_scalar
 from truckvla.world.vehicles import CarGeometry, TruckGeometry, limits_for, max_accel
 
 
@@ -30,7 +30,7 @@ class DriverProfile:
     """Ranges a scenario's style is drawn from (uniform), per ego vehicle."""
 
     headway: tuple[float, float]  # s, desired time gap to the leader
-    lc_duration: tuple[float, float]  # s, lane change from start of lateral motion to settled
+    lc_duration: tuple[float, float]  # s, length of the minimum-jerk lateral profile (its ends are slow)
     b_comf: tuple[float, float]  # m/s^2, deceleration it plans with
     accel_use: tuple[float, float]  # fraction of the available acceleration it uses
     merge_lead: tuple[float, float]  # s before a closure at which it starts to merge out
@@ -50,16 +50,44 @@ class DriverProfile:
 
 
 TRUCK_PROFILE = DriverProfile(
-    headway=(1.9, 2.6), lc_duration=(6.0, 8.0), b_comf=(1.0, 1.8), accel_use=(0.8, 1.0), merge_lead=(10.0, 14.0),
-    berth=(0.25, 0.45), speed_offset=(-2.5 * MPH, 0.0), caution=(3 * MPH, 8 * MPH), reaction=(0.5, 1.0),
-    steer_lag=(0.25, 0.4), wander=(0.02, 0.06), curve_comp=(0.5, 1.0), lc_return=0.7, gap_min=18.0,
-    lc_threshold=0.3, keep_right=0.4, preview=1.3, a_idm=1.0,
+    headway=(1.9, 2.6),
+    lc_duration=(6.8, 9.0),  # observed (|dd/dt| > 0.1 m/s) ~6-8 s
+    b_comf=(1.0, 1.8),
+    accel_use=(0.8, 1.0),
+    merge_lead=(10.0, 14.0),
+    berth=(0.25, 0.45),
+    speed_offset=(-2.5 * MPH, 0.0),
+    caution=(3 * MPH, 8 * MPH),
+    reaction=(0.5, 1.0),
+    steer_lag=(0.25, 0.4),
+    wander=(0.02, 0.06),
+    curve_comp=(0.5, 1.0),
+    lc_return=0.7,
+    gap_min=18.0,
+    lc_threshold=0.3,
+    keep_right=0.4,
+    preview=1.3,
+    a_idm=1.0,
 )
 CAR_PROFILE = DriverProfile(
-    headway=(1.2, 1.5), lc_duration=(4.0, 5.0), b_comf=(1.8, 3.0), accel_use=(0.6, 1.0), merge_lead=(6.0, 9.0),
-    berth=(0.05, 0.25), speed_offset=(0.0, 5 * MPH), caution=(0.0, 4 * MPH), reaction=(0.4, 0.8),
-    steer_lag=(0.15, 0.3), wander=(0.02, 0.06), curve_comp=(0.0, 0.0), lc_return=0.3, gap_min=8.0,
-    lc_threshold=0.15, keep_right=0.1, preview=1.0, a_idm=1.5,
+    headway=(1.2, 1.5),
+    lc_duration=(4.3, 5.4),  # observed ~4-5 s
+    b_comf=(1.8, 3.0),
+    accel_use=(0.6, 1.0),
+    merge_lead=(6.0, 9.0),
+    berth=(0.05, 0.25),
+    speed_offset=(0.0, 5 * MPH),
+    caution=(0.0, 4 * MPH),
+    reaction=(0.4, 0.8),
+    steer_lag=(0.15, 0.3),
+    wander=(0.02, 0.06),
+    curve_comp=(0.0, 0.0),
+    lc_return=0.3,
+    gap_min=8.0,
+    lc_threshold=0.15,
+    keep_right=0.1,
+    preview=1.0,
+    a_idm=1.5,
 )
 
 
@@ -93,12 +121,23 @@ def draw_style(rng: np.random.Generator, vehicle: str) -> DriverStyle:
     amp = u(p.wander)
     split = u((0.3, 0.7))
     return DriverStyle(
-        headway=u(p.headway), lc_duration=u(p.lc_duration), b_comf=u(p.b_comf), accel_use=u(p.accel_use),
-        merge_lead=u(p.merge_lead), berth=u(p.berth), speed_offset=u(p.speed_offset), caution=u(p.caution),
-        reaction=u(p.reaction), steer_lag=u(p.steer_lag), curve_comp=u(p.curve_comp),
-        lc_return=bool(rng.random() < p.lc_return), bias=u((-0.08, 0.08)),
-        wander_amp=(amp * split, amp * (1 - split)), wander_period=(u((5.0, 9.0)), u((12.0, 25.0))),
-        wander_phase=(u((0, 2 * math.pi)), u((0, 2 * math.pi))), mass=u(limits_for(vehicle).mass),
+        headway=u(p.headway),
+        lc_duration=u(p.lc_duration),
+        b_comf=u(p.b_comf),
+        accel_use=u(p.accel_use),
+        merge_lead=u(p.merge_lead),
+        berth=u(p.berth),
+        speed_offset=u(p.speed_offset),
+        caution=u(p.caution),
+        reaction=u(p.reaction),
+        steer_lag=u(p.steer_lag),
+        curve_comp=u(p.curve_comp),
+        lc_return=bool(rng.random() < p.lc_return),
+        bias=u((-0.08, 0.08)),
+        wander_amp=(amp * split, amp * (1 - split)),
+        wander_period=(u((5.0, 9.0)), u((12.0, 25.0))),
+        wander_phase=(u((0, 2 * math.pi)), u((0, 2 * math.pi))),
+        mass=u(limits_for(vehicle).mass),
     )
 
 
@@ -152,6 +191,7 @@ class Driver:
         self.cooldown_until = 0.0
         self.return_lane = None
         self.signal = None  # lane it signals to move into
+        self.drop_back = False  # slowing a little to merge behind a vehicle in the target lane
         self.n_delay = max(int(round(style.reaction / 0.1)), 1)
         self.queue = deque([0.0] * self.n_delay, maxlen=self.n_delay)
         self.lanes_occ = np.zeros(self.n_lanes, dtype=bool)
@@ -190,23 +230,36 @@ class Driver:
                     v_lane[lane, zone] = np.minimum(v_lane[lane, zone], v_scene)
         # anticipation: v(s)^2 <= min over s' >= s of v_des(s')^2 + 2 b (s' - s)
         e = v_lane**2 + 2 * self.b_plan * s
-        v_allow = np.sqrt(np.maximum(np.minimum.accumulate(e[:, ::-1], 1)[:, ::-1] - 2 * self.b_plan * s, 0.0))
+        v_allow = np.sqrt(
+            np.maximum(np.minimum.accumulate(e[:, ::-1], 1)[:, ::-1] - 2 * self.b_plan * s, 0.0)
+        )
         comp = np.zeros(len(s))
         if self.truck:  # centre the swept path: steer out by part of the trailer's off-tracking
             g = self.geom
-            comp = -st.curve_comp * scn.kappa * (g.trailer_wheelbase**2 - g.kingpin_offset**2 - g.wheelbase**2) / 4
+            comp = (
+                -st.curve_comp
+                * scn.kappa
+                * (g.trailer_wheelbase**2 - g.kingpin_offset**2 - g.wheelbase**2)
+                / 4
+            )
         off = np.clip(berth + comp[None] + st.bias, -self.room, self.room)
         centre = (np.arange(self.n_lanes)[:, None] + 0.5) * self.w + scn.shift[None]
         self.lane_d = [row.tolist() for row in centre + off]
         self.v_allow = [row.tolist() for row in v_allow]
 
     def initial_speed(self) -> float:
-        return _at(self.v_allow[self.lane], self.scn.ego_s0)
+        v = _at(self.v_allow[self.lane], self.scn.ego_s0)
+        for c in self.scn.closures:
+            if self.lane in c.lanes:
+                v = min(v, self._merge_speed(c.s_start - self.margin_end - self.scn.ego_s0 - self.front))
+        return v
 
     def wander(self, t: float) -> float:
         st = self.style
-        return sum(a * math.sin(2 * math.pi * t / p + ph)
-                   for a, p, ph in zip(st.wander_amp, st.wander_period, st.wander_phase, strict=True))
+        return sum(
+            a * math.sin(2 * math.pi * t / p + ph)
+            for a, p, ph in zip(st.wander_amp, st.wander_period, st.wander_phase, strict=True)
+        )
 
     def d_ref(self, t: float, s: float) -> float:
         if self.lc is None:
@@ -248,8 +301,9 @@ class Driver:
         lanes = lanes.copy()
         if self.signal is not None and traffic is not None and self._yields(traffic, self.signal, e, s_rear):
             lanes[self.signal] = True  # the follower there has seen the signal and makes room
-        return EgoView(e.s, s_front, s_rear, e.v, e.acc, lanes, self.style.headway, self.profile.a_idm,
-                       self.style.b_comf)
+        return EgoView(
+            e.s, s_front, s_rear, e.v, e.acc, lanes, self.style.headway, self.profile.a_idm, self.style.b_comf
+        )
 
     # ---- lane decisions ----
 
@@ -272,13 +326,13 @@ class Driver:
                 time_to = (c.s_start - s_front) / v
                 if time_to < self.style.merge_lead and s_front < c.s_start - v * self.style.lc_duration * 0.6:
                     away = self.lane + side
-                    if self._open(away, e.s) and not (self.truck and away == self.n_lanes - 1 and self.n_lanes >= 3
-                                                      and side > 0 and self.lane == self.n_lanes - 2):
+                    banned = self.truck and self.n_lanes >= 3 and away == self.n_lanes - 1  # trucks keep out
+                    if self._open(away, e.s) and not banned:
                         self.return_lane = self.lane if self.style.lc_return else None
                         return away, False
-        if self.return_lane is not None and all(s_rear > c.s_end + 30.0 for c in self.scn.closures):
-            if self._open(self.return_lane, e.s):
-                return self.return_lane, False
+        past = all(s_rear > c.s_end + 30.0 for c in self.scn.closures)
+        if self.return_lane is not None and past and self._open(self.return_lane, e.s):
+            return self.return_lane, False
         if self.scn.spec.family == "general" and t >= self.cooldown_until:
             return self._discretionary(e, s_front, s_rear), False
         return self.lane, False
@@ -286,7 +340,7 @@ class Driver:
     def _neighbours(self, traffic: Traffic, lane: int, e: EgoState, s_front: float, s_rear: float):
         """Lead and lag gaps in `lane` and the accelerations they imply."""
         if traffic.n == 0:
-            return np.inf, e.v, np.inf, 0.0
+            return np.inf, e.v, 0.0, np.inf, 0.0
         occ = (traffic.lane == lane) | (traffic.tgt == lane)
         front, rear = traffic.s + traffic.half, traffic.s - traffic.half
         ahead = occ & (traffic.s > e.s)
@@ -296,15 +350,25 @@ class Driver:
         i, j = int(g_lead.argmin()), int(g_lag.argmin())
         gl, gf = float(g_lead[i]), float(g_lag[j])
         v_lead = float(traffic.v[i]) if np.isfinite(gl) else e.v
+        a_lead = float(traffic.acc[i]) if np.isfinite(gl) else 0.0
         a_fol = 0.0
         if np.isfinite(gf):
             p = traffic.p
-            a_fol = float(idm_accel(traffic.v[j], traffic.v[j] + 3.0, gf, traffic.v[j] - e.v, p.T[j], p.a[j], p.b[j],
-                                    p.s0[j]))
-        return gl, v_lead, gf, a_fol
+            a_fol = acc_accel_scalar(
+                float(traffic.v[j]),
+                float(traffic.v[j]) + 3.0,
+                gf,
+                e.v,
+                e.acc,
+                float(p.T[j]),
+                float(p.a[j]),
+                float(p.b[j]),
+                float(p.s0[j]),
+            )
+        return gl, v_lead, a_lead, gf, a_fol
 
     def _yields(self, traffic: Traffic, lane: int, e: EgoState, s_rear: float) -> bool:
-        """Whether the nearest follower in `lane` can let the ego in braking at most 1.5 m/s^2."""
+        """Whether the nearest follower in `lane` can let the ego in braking at most 3 m/s^2."""
         if traffic.n == 0:
             return False
         behind = ((traffic.lane == lane) | (traffic.tgt == lane)) & (traffic.s <= e.s)
@@ -313,37 +377,62 @@ class Driver:
         if not math.isfinite(g[j]) or g[j] > 150.0:
             return False
         p = traffic.p
-        a = idm_accel(traffic.v[j], traffic.v[j] + 3.0, g[j], traffic.v[j] - e.v, p.T[j], p.a[j], p.b[j], p.s0[j])
-        return bool(a > -1.5)
+        vj = float(traffic.v[j])
+        a = acc_accel_scalar(
+            vj, vj + 3.0, float(g[j]), e.v, e.acc, float(p.T[j]), float(p.a[j]), float(p.b[j]), float(p.s0[j])
+        )
+        return a > -3.0
 
-    def _gap_ok(self, traffic: Traffic, lane: int, e: EgoState, s_front: float, s_rear: float,
-                mandatory: bool) -> bool:
-        gl, v_lead, gf, a_fol = self._neighbours(traffic, lane, e, s_front, s_rear)
+    def _gap_ok(
+        self, traffic: Traffic, lane: int, e: EgoState, s_front: float, s_rear: float, mandatory: bool
+    ) -> bool:
+        gl, v_lead, a_lead, gf, a_fol = self._neighbours(traffic, lane, e, s_front, s_rear)
         gmin = self.profile.gap_min * (0.6 if mandatory else 1.0)
-        a_me = self._follow(e.v, gl, v_lead)
+        a_me = self._follow(e.v, gl, v_lead, a_lead)
         ok_lead = gl > gmin + 0.3 * e.v and a_me > -0.5 * self.style.b_comf
-        return ok_lead and gf > gmin + 0.2 * e.v and a_fol > (-1.5 if mandatory else -1.0)
+        # someone just ahead in the target lane, not pulling away: drop back behind them
+        self.drop_back = mandatory and (
+            (not ok_lead and gl > -self.front - self.rear and v_lead - e.v < 1.0) or gf < 0.0
+        )  # or someone alongside: let them go by
+        return ok_lead and gf > gmin + 0.2 * e.v and a_fol > (-3.0 if mandatory else -1.0)
 
-    def _follow(self, v: float, gap: float, v_lead: float, headway: float | None = None) -> float:
-        """IDM+ interaction term with the driver's headway and comfortable deceleration."""
+    def _follow(
+        self, v: float, gap: float, v_lead: float, a_lead: float = 0.0, headway: float | None = None
+    ) -> float:
+        """IDM+ interaction term with the driver's headway and comfortable deceleration, relaxed by
+        the constant-acceleration heuristic (as traffic.acc_accel) so a stable short gap is no emergency."""
         if not math.isfinite(gap):
             return math.inf
-        st, a = self.style, self.profile.a_idm
+        st, a, b = self.style, self.profile.a_idm, self.style.b_comf
         headway = st.headway if headway is None else headway
-        s_star = 4.0 + max(0.0, v * headway + v * (v - v_lead) / (2 * math.sqrt(a * st.b_comf)))
-        return a * (1.0 - (s_star / max(gap, 0.1)) ** 2)
+        g = max(gap, 0.1)
+        s_star = 4.0 + max(0.0, v * headway + v * (v - v_lead) / (2 * math.sqrt(a * b)))
+        a_int = a * (1.0 - (s_star / g) ** 2)
+        al = min(a_lead, a)
+        if v_lead * (v - v_lead) <= -2 * g * al and v_lead * v_lead - 2 * g * al > 1e-6:
+            cah = v * v * al / (v_lead * v_lead - 2 * g * al)
+        else:
+            cah = al - max(v - v_lead, 0.0) ** 2 / (2 * g)
+        if a_int >= cah:
+            return a_int
+        return 0.01 * a_int + 0.99 * (cah + b * math.tanh((a_int - cah) / b))
 
     def _discretionary(self, e: EgoState, s_front: float, s_rear: float) -> int:
         traffic = self._traffic
-        gl, vl, _, _ = self._neighbours(traffic, self.lane, e, s_front, s_rear)
-        a_cur = min(self._follow(e.v, gl, vl), 1.0)
+        gl, vl, al, _, _ = self._neighbours(traffic, self.lane, e, s_front, s_rear)
+        a_cur = min(self._follow(e.v, gl, vl, al), 1.0)
         best, best_gain = self.lane, 0.0
         for step in (-1, 1):
             lane = self.lane + step
             if not self._open(lane, e.s) or (self.truck and self.n_lanes >= 3 and lane == self.n_lanes - 1):
                 continue
-            g2, v2, _, _ = self._neighbours(traffic, lane, e, s_front, s_rear)
-            gain = min(self._follow(e.v, g2, v2), 1.0) - a_cur - self.profile.lc_threshold + self.profile.keep_right * -step
+            g2, v2, a2, _, _ = self._neighbours(traffic, lane, e, s_front, s_rear)
+            gain = (
+                min(self._follow(e.v, g2, v2, a2), 1.0)
+                - a_cur
+                - self.profile.lc_threshold
+                + self.profile.keep_right * -step
+            )
             if gain > best_gain:
                 best, best_gain = lane, gain
         return best
@@ -358,6 +447,7 @@ class Driver:
             return
         s_front, s_rear, _, _ = self._ext
         want, mandatory = self._desired(t, e, s_front, s_rear)
+        self.drop_back = False
         if want == self.lane:
             self.pending = self.signal = None
             return
@@ -378,7 +468,7 @@ class Driver:
         st = self.style
         s_front = self._ext[0]
         v = e.v
-        gap, v_lead, gap2, v_lead2 = math.inf, v, math.inf, v
+        gap, v_lead, a_lead, gap2, v_lead2, a_lead2 = math.inf, v, 0.0, math.inf, v, 0.0
         if traffic.n:
             # leaders: the lane it keeps or moves into, and (with a short time gap, as it is leaving
             # them) anyone else the cab front would still hit
@@ -398,9 +488,9 @@ class Driver:
                 i = int(g.argmin())
                 if math.isfinite(g[i]):
                     if first:
-                        gap, v_lead = float(g[i]), float(traffic.v[i])
+                        gap, v_lead, a_lead = float(g[i]), float(traffic.v[i]), float(traffic.acc[i])
                     else:
-                        gap2, v_lead2 = float(g[i]), float(traffic.v[i])
+                        gap2, v_lead2, a_lead2 = float(g[i]), float(traffic.v[i]), float(traffic.acc[i])
         preview = e.s + v * 1.0
         lanes = [self.lane] if self.lc is None else [self.lc[2], self.lc[3]]
         v_target = min(_at(self.v_allow[ln], preview) for ln in lanes)
@@ -415,9 +505,12 @@ class Driver:
                 v_target = min(v_target, max(room + self.front, 0.0) / remaining + 0.5)
         a_avail = max_accel(self.lim, v, st.mass) * st.accel_use
         a_free = min(max(0.6 * (v_target - v), -st.b_comf), a_avail)
-        a_cmd = min(a_free, self._follow(v, gap, v_lead), self._follow(v, gap2, v_lead2, 0.5))
+        if self.drop_back and self.signal is not None and self.lc is None:
+            a_free = min(a_free, -0.4 * st.b_comf)
+        a_cmd = min(
+            a_free, self._follow(v, gap, v_lead, a_lead), self._follow(v, gap2, v_lead2, a_lead2, 0.5)
+        )
         a_cmd = min(max(a_cmd, -self.lim.b_hard), a_avail)
-        self.debug = (t, gap, v_lead, v_target, a_cmd, self.lane, self.lc is not None)
         self.queue.append(a_cmd)
         a_applied = self.queue[0]
         if min(gap, gap2) < 2.0 + 0.3 * v:  # imminent: brake now, no reaction delay
@@ -425,9 +518,9 @@ class Driver:
         return a_applied, self._steer(t, e)
 
     def _merge_speed(self, room: float) -> float:
-        """Fastest speed from which braking at b_plan keeps a full lane change possible before `room`
+        """Fastest speed from which comfortable braking keeps a full lane change possible before `room`
         runs out: v <= x / T_lc at every remaining distance x, reached by braking at b_plan."""
-        b, T, x = self.b_plan, self.style.lc_duration, max(room, 0.0)
+        b, T, x = self.style.b_comf, self.style.lc_duration, max(room, 0.0)
         return x / T if x < b * T * T else math.sqrt(2 * b * x - (b * T) ** 2)
 
     def _steer(self, t: float, e: EgoState) -> float:

@@ -26,7 +26,11 @@ def aashto_min_radius(v: float) -> float:
 
 
 def curvature_profile(
-    rng: np.random.Generator, length: float, design_speed: float, p_curve: float, curve_at: float | None = None
+    rng: np.random.Generator,
+    length: float,
+    design_speed: float,
+    p_curve: float,
+    curve_at: float | None = None,
 ) -> np.ndarray:
     """Curvature (1/m) at every DS metres: straights, clothoid-arc-clothoid curves.
 

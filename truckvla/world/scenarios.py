@@ -26,8 +26,17 @@ SIGN = (0, 150, 255)
 AMBER = (0, 190, 255)
 CONCRETE = (175, 178, 180)
 HIVIS = (40, 235, 200)
-CAR_COLORS = ((235, 235, 235), (30, 30, 32), (175, 175, 178), (40, 40, 190), (150, 70, 30), (105, 105, 108),
-              (50, 90, 45), (70, 130, 190), (120, 40, 110))
+CAR_COLORS = (
+    (235, 235, 235),
+    (30, 30, 32),
+    (175, 175, 178),
+    (40, 40, 190),
+    (150, 70, 30),
+    (105, 105, 108),
+    (50, 90, 45),
+    (70, 130, 190),
+    (120, 40, 110),
+)
 TRAILER_COLORS = ((228, 228, 226), (200, 200, 198), (60, 60, 170), (150, 120, 70))
 
 # MUTCD 2009 Table 6C-2: longitudinal buffer space (ft) by speed (mph)
@@ -105,7 +114,9 @@ def closure_band(scn: Scenario, c: Closure, s: np.ndarray) -> tuple[np.ndarray, 
 # spec lists
 
 
-def scenario_specs(corpus: str, counts, vehicle: str, duration_s: float, base_seed: int) -> list[ScenarioSpec]:
+def scenario_specs(
+    corpus: str, counts, vehicle: str, duration_s: float, base_seed: int
+) -> list[ScenarioSpec]:
     """Specs for one corpus: `counts` maps family -> number (a dict or an object with attributes).
 
     Seeds come from (base_seed, corpus, family, index) so corpora never share a world."""
@@ -136,7 +147,9 @@ class _Layout:
     def static(self, kind, s, d, size, color, flashing=False, yaw=0.0):
         x, y, h = self.road.to_world(np.atleast_1d(s), np.atleast_1d(d))
         for xi, yi, hi in zip(x, y, h, strict=True):
-            self.statics.append(StaticObject(kind, float(xi), float(yi), float(hi + yaw), size, color, flashing))
+            self.statics.append(
+                StaticObject(kind, float(xi), float(yi), float(hi + yaw), size, color, flashing)
+            )
 
     def stopped(self, kind, s, d, size, color, yaw=0.0, flashing=False):
         x, y, h = self.road.to_world(np.array([s]), np.array([d]))
@@ -175,6 +188,14 @@ def _nominal_speed(vehicle: str, limit: float) -> float:
     return min(limit, 29.0) if vehicle == "truck" else limit + 2 * MPH
 
 
+def _merge_event_time(rng, spec: ScenarioSpec) -> float:
+    """When (at the nominal speed) the ego would reach a closure of its own lane: late enough for the
+    merge to fit (trucks need longer), early enough that the drive reaches the closure."""
+    if spec.vehicle == "truck":
+        return max(min(rng.uniform(10.0, 14.0), spec.duration_s - rng.uniform(0.5, 2.5)), 7.0)
+    return max(min(rng.uniform(6.5, 10.5), spec.duration_s - rng.uniform(1.5, 3.5)), 5.0)
+
+
 def _ego_lane(rng, vehicle: str, n_lanes: int) -> int:
     """Trucks keep to the right lanes; cars use any."""
     if vehicle == "truck":
@@ -205,10 +226,8 @@ def _construction(rng, spec, n_frames):
     if spec.vehicle == "truck" and not in_closed and not right and rng.random() < 0.5:
         ego_lane = max(ego_lane - 1, 0)  # trucks often stay right, away from a left closure
     v_nom = _nominal_speed(spec.vehicle, limit_mph * MPH)
-    if in_closed:
-        t_ev = rng.uniform(9.0, 13.0) if spec.vehicle == "truck" else rng.uniform(6.0, 10.0)
-    else:
-        t_ev = rng.uniform(2.0, max(3.0, 0.6 * spec.duration_s))
+    # when (at the nominal speed) the ego reaches the taper
+    t_ev = _merge_event_time(rng, spec) if in_closed else rng.uniform(2.0, max(3.0, 0.6 * spec.duration_s))
     s_start = EGO_S0 + v_nom * t_ev
 
     reduce_mph = float(rng.choice([0, 10, 10, 10, 15, 20]))
@@ -223,20 +242,27 @@ def _construction(rng, spec, n_frames):
     if rng.random() < 0.3:
         shift_m = -side * rng.uniform(0.6, 1.4)  # open lanes move away from the work space
         shifting = 0.5 * taper  # MUTCD shifting taper >= L/2
-        shift = np.interp(road.s, [s_full, s_full + shifting, s_work1, s_work1 + shifting], [0, shift_m, shift_m, 0])
+        shift = np.interp(
+            road.s, [s_full, s_full + shifting, s_work1, s_work1 + shifting], [0, shift_m, shift_m, 0]
+        )
     lane_line = w if right else (n_lanes - 1) * w  # line between the closed and the adjacent open lane
     outer = 0.0 if right else n_lanes * w
     inset = side * 0.3  # devices sit 0.3 m inside the closed lane
     closure = Closure(
-        "work_zone", (closed,), s_start, s_full, s_end,
+        "work_zone",
+        (closed,),
+        s_start,
+        s_full,
+        s_end,
         -road.shoulder_right - 1.0 if right else lane_line,
         lane_line if right else n_lanes * w + road.shoulder_left + 1.0,
     )
     zones = [(s_start - rng.uniform(100.0, 300.0), s_end + 50.0, wz_mph * MPH)] if reduce_mph else []
     limit = _speed_profile(road, zones)
 
-    device, dsize, dcolor = (("barrel", (0.6, 0.6, 0.95), DRUM) if rng.random() < 0.6
-                             else ("cone", (0.36, 0.36, 0.71), ORANGE))
+    device, dsize, dcolor = (
+        ("barrel", (0.6, 0.6, 0.95), DRUM) if rng.random() < 0.6 else ("cone", (0.36, 0.36, 0.71), ORANGE)
+    )
     taper_gap = limit_mph * FT * rng.uniform(0.6, 1.0)  # MUTCD 6F.63: taper spacing <= S ft
     tangent_gap = 2.0 * wz_mph * FT * rng.uniform(0.5, 1.0)  # tangent spacing <= 2S ft
     s, d = _line(s_start, s_full, outer, lane_line + inset, taper_gap)
@@ -252,7 +278,9 @@ def _construction(rng, spec, n_frames):
     barrier = rng.random() < 0.4
     if barrier:
         s = np.arange(s_work0, s_work1, 4.0)
-        lay.static("barrier", s, lane_line + 4.0 * inset + np.interp(s, road.s, shift), (3.8, 0.6, 0.81), CONCRETE)
+        lay.static(
+            "barrier", s, lane_line + 4.0 * inset + np.interp(s, road.s, shift), (3.8, 0.6, 0.81), CONCRETE
+        )
     else:
         sw = rng.uniform(s_work0 + 10.0, max(s_work0 + 11.0, s_work1 - 20.0))
         lay.stopped("truck", sw, road.lane_center(closed) + side * 0.2, (9.0, 2.5, 3.2), (0, 160, 240))
@@ -285,8 +313,11 @@ def _accident(rng, spec, n_frames):
     if where == "lane":
         lane = int(rng.choice([0, n_lanes - 1, 1], p=[0.45, 0.35, 0.2]))
         in_lane = rng.random() < 0.5
-        ego_lane = lane if in_lane else (lane + 1 if lane + 1 < n_lanes and (lane == 0 or rng.random() < 0.5)
-                                         else lane - 1)
+        ego_lane = (
+            lane
+            if in_lane
+            else (lane + 1 if lane + 1 < n_lanes and (lane == 0 or rng.random() < 0.5) else lane - 1)
+        )
         d_lo = -road.shoulder_right - 1.0 if lane == 0 else lane * w
         d_hi = n_lanes * w + road.shoulder_left + 1.0 if lane == n_lanes - 1 else (lane + 1) * w
         lanes = (lane,)
@@ -301,10 +332,7 @@ def _accident(rng, spec, n_frames):
         ego_lane = int(rng.choice([n_lanes - 1, n_lanes - 2])) if spec.vehicle == "car" else 1
         d_lo, d_hi, lanes = n_lanes * w + 0.25, n_lanes * w + road.shoulder_left + 1.0, ()
         area = (n_lanes * w + 0.45, n_lanes * w + road.shoulder_left - 0.15)
-    if in_lane:
-        t_ev = rng.uniform(9.0, 13.0) if spec.vehicle == "truck" else rng.uniform(6.0, 10.0)
-    else:
-        t_ev = rng.uniform(3.0, max(4.0, 0.7 * spec.duration_s))
+    t_ev = _merge_event_time(rng, spec) if in_lane else rng.uniform(3.0, max(4.0, 0.7 * spec.duration_s))
     s_start = EGO_S0 + v_nom * t_ev
     taper = rng.uniform(30.0, 70.0)  # incident tapers are short (MUTCD 6I: devices as available)
     s_full = s_start + taper
@@ -312,22 +340,30 @@ def _accident(rng, spec, n_frames):
     room = area[1] - area[0]
 
     flashing_dev = rng.random() < 0.6
-    kind, size, color = (("flare", (0.3, 0.3, 0.12), FLARE) if flashing_dev else ("cone", (0.36, 0.36, 0.71), ORANGE))
+    kind, size, color = (
+        ("flare", (0.3, 0.3, 0.12), FLARE) if flashing_dev else ("cone", (0.36, 0.36, 0.71), ORANGE)
+    )
     if where == "shoulder_right":
         near, far = area[1], area[0]
     elif where == "shoulder_left":
         near, far = area[0], area[1]
     else:
-        near, far = (area[1], area[0]) if ego_lane > lane or (ego_lane == lane and lane == 0) else (area[0], area[1])
+        near, far = (
+            (area[1], area[0]) if ego_lane > lane or (ego_lane == lane and lane == 0) else (area[0], area[1])
+        )
     s, d = _line(s_start, s_full, far, near, rng.uniform(6.0, 12.0))
     lay.static(kind, s, d, size, color, flashing=flashing_dev)
 
     pos = s_full + rng.uniform(5.0, 12.0)
-    names = list(rng.choice(list(EMERGENCY), size=int(rng.integers(1, 3)), replace=False))
+    names = [str(rng.choice(["police", "fire", "ambulance"]))]  # the first responder, lights on
+    if rng.random() < 0.5:
+        names.append(str(rng.choice([k for k in EMERGENCY if k != names[0]])))
     ev = names[0]
     (length, width, height), col = EMERGENCY[ev]
     yaw = rng.uniform(-0.25, 0.25) if room - width > 0.8 else 0.0
-    lay.stopped("emergency", pos + length / 2, mid, (length, width, height), col, yaw=yaw, flashing=ev != "tow")
+    lay.stopped(
+        "emergency", pos + length / 2, mid, (length, width, height), col, yaw=yaw, flashing=ev != "tow"
+    )
     pos += length + rng.uniform(6.0, 15.0)
     for _ in range(int(rng.integers(1, 4))):
         length, width, height = 4.7, 1.85, 1.45
@@ -351,8 +387,12 @@ def _accident(rng, spec, n_frames):
     s_end = s_scene1 + 10.0
     closure = Closure("incident" if lanes else "shoulder", lanes, s_start, s_full, s_end, d_lo, d_hi)
     limit = _speed_profile(road, [])
-    info = {"scene": where, "scene_lane": str(lanes[0]) if lanes else "shoulder", "emergency": ",".join(names),
-            "devices": kind}
+    info = {
+        "scene": where,
+        "scene_lane": str(lanes[0]) if lanes else "shoulder",
+        "emergency": ",".join(names),
+        "devices": kind,
+    }
     return road, lay, limit, np.zeros(len(road.s)), (closure,), ((s_start, s_end),), ego_lane, where, info
 
 
@@ -375,7 +415,7 @@ def _general(rng, spec, n_frames):
 
 def _traffic(rng, scn_parts, spec: ScenarioSpec) -> TrafficInit:
     road, closures, ego_lane, subtype, limit = scn_parts
-    n_lanes, w = road.n_lanes, road.lane_width
+    n_lanes = road.n_lanes
     v_ego = _nominal_speed(spec.vehicle, road.speed_limit)
     closed = {ln for c in closures for ln in c.lanes}
     ego_front, ego_rear = (7.5, 15.0) if spec.vehicle == "truck" else (3.8, 1.1)
@@ -394,12 +434,20 @@ def _traffic(rng, scn_parts, spec: ScenarioSpec) -> TrafficInit:
             pos += length + 8.0 + 1.6 * v_lim + rng.exponential(1.0 / density)
     rows = [r for r in rows if not _near_ego(r, ego_lane, v_ego, spec, ego_front, ego_rear)]
     if subtype in ("follow", "slowdown", "lane_change"):
-        headway = {"follow": rng.uniform(1.6, 2.6), "slowdown": rng.uniform(1.8, 2.8), "lane_change": rng.uniform(4, 8)}
-        fac = {"follow": rng.uniform(0.85, 0.97), "slowdown": 1.0, "lane_change": rng.uniform(0.6, 0.8)}[subtype]
+        headway = {
+            "follow": rng.uniform(1.6, 2.6),
+            "slowdown": rng.uniform(1.8, 2.8),
+            "lane_change": rng.uniform(4, 8),
+        }
+        fac = {"follow": rng.uniform(0.85, 0.97), "slowdown": 1.0, "lane_change": rng.uniform(0.6, 0.8)}[
+            subtype
+        ]
         truck = subtype == "lane_change" and rng.random() < 0.5
         length = 21.0 if truck else 4.8
         dv = max(v_ego - fac * road.speed_limit, 0.0)
-        gap = headway[subtype] * v_ego + (dv * dv / 1.0 if subtype == "follow" else 0.0)  # room to slow gently
+        gap = headway[subtype] * v_ego + (
+            dv * dv / 1.0 if subtype == "follow" else 0.0
+        )  # room to slow gently
         s_lead = EGO_S0 + ego_front + gap + length / 2
         rows = [r for r in rows if not (r[0] == ego_lane and EGO_S0 < r[1] < s_lead + 40.0 + 2.0 * v_ego)]
         rows.append([ego_lane, s_lead, length, truck, fac, road.speed_limit])
@@ -439,17 +487,40 @@ def _traffic(rng, scn_parts, spec: ScenarioSpec) -> TrafficInit:
     if cut is not None:
         j = int(np.flatnonzero((lane == rows[cut[0]][0]) & (np.abs(a[:, 1] - rows[cut[0]][1]) < 1e-9))[0])
         cut_t[j], cut_dir[j] = cut[2], cut[1]
-    sizes = np.stack([a[:, 2], np.where(truck, 2.6, rng.uniform(1.75, 1.95, n)), np.where(truck, 4.1, 1.5)], 1)
-    colors = np.array([TRAILER_COLORS[int(rng.integers(len(TRAILER_COLORS)))] if t else
-                       CAR_COLORS[int(rng.integers(len(CAR_COLORS)))] for t in truck], dtype=float)
+    sizes = np.stack(
+        [a[:, 2], np.where(truck, 2.6, rng.uniform(1.75, 1.95, n)), np.where(truck, 4.1, 1.5)], 1
+    )
+    colors = np.array(
+        [
+            TRAILER_COLORS[int(rng.integers(len(TRAILER_COLORS)))]
+            if t
+            else CAR_COLORS[int(rng.integers(len(CAR_COLORS)))]
+            for t in truck
+        ],
+        dtype=float,
+    )
     return TrafficInit(
-        kind=tuple("truck" if t else "car" for t in truck), size=sizes, color=colors, s=a[:, 1], lane=lane, v=v,
-        v_factor=a[:, 4], v_cap=v_cap, a_lat=np.where(truck, 1.6, rng.uniform(2.5, 3.5, n)), T=T,
+        kind=tuple("truck" if t else "car" for t in truck),
+        size=sizes,
+        color=colors,
+        s=a[:, 1],
+        lane=lane,
+        v=v,
+        v_factor=a[:, 4],
+        v_cap=v_cap,
+        a_lat=np.where(truck, 1.6, rng.uniform(2.5, 3.5, n)),
+        T=T,
         a=np.where(truck, rng.uniform(0.3, 0.6, n), rng.uniform(1.0, 1.8, n)),
-        b=np.where(truck, 1.5, rng.uniform(1.5, 2.5, n)), b_max=np.where(truck, 4.5, 7.0),
-        s0=np.where(truck, 3.0, 2.0), polite=rng.uniform(0.1, 0.5, n),
+        b=np.where(truck, 1.5, rng.uniform(1.5, 2.5, n)),
+        b_max=np.where(truck, 4.5, 7.0),
+        s0=np.where(truck, 3.0, 2.0),
+        polite=rng.uniform(0.1, 0.5, n),
         t_lc=np.where(truck, rng.uniform(5.0, 7.0, n), rng.uniform(3.5, 5.5, n)),
-        slow_t=slow_t, slow_v=slow_v, slow_b=slow_b, cut_t=cut_t, cut_dir=cut_dir,
+        slow_t=slow_t,
+        slow_v=slow_v,
+        slow_b=slow_b,
+        cut_t=cut_t,
+        cut_dir=cut_dir,
     )
 
 
@@ -457,7 +528,11 @@ def _near_ego(row, ego_lane, v_ego, spec, ego_front, ego_rear) -> bool:
     lane, s, length = row[0], row[1], row[2]
     if lane == ego_lane:
         headway = 2.0 if spec.vehicle == "truck" else 1.3
-        return EGO_S0 - ego_rear - length / 2 - 10.0 - 1.5 * v_ego < s < EGO_S0 + ego_front + length / 2 + 1.3 * headway * v_ego
+        return (
+            EGO_S0 - ego_rear - length / 2 - 10.0 - 1.5 * v_ego
+            < s
+            < EGO_S0 + ego_front + length / 2 + 1.3 * headway * v_ego
+        )
     if abs(lane - ego_lane) == 1:
         return EGO_S0 - ego_rear - length / 2 - 3.0 < s < EGO_S0 + ego_front + length / 2 + 3.0
     return False
@@ -476,17 +551,39 @@ def make_scenario(spec: ScenarioSpec) -> Scenario:
     traffic = _traffic(rng, (road, closures, ego_lane, subtype, limit), spec)
     c = closures[0] if closures else None
     info = {
-        "scenario_id": spec.scenario_id, "family": spec.family, "vehicle": spec.vehicle, "seed": str(spec.seed),
-        "subtype": subtype, "n_lanes": str(road.n_lanes), "lane_width_m": f"{road.lane_width:.2f}",
-        "speed_limit_mps": f"{road.speed_limit:.2f}", "ego_start_lane": str(ego_lane),
+        "scenario_id": spec.scenario_id,
+        "family": spec.family,
+        "vehicle": spec.vehicle,
+        "seed": str(spec.seed),
+        "subtype": subtype,
+        "n_lanes": str(road.n_lanes),
+        "lane_width_m": f"{road.lane_width:.2f}",
+        "speed_limit_mps": f"{road.speed_limit:.2f}",
+        "ego_start_lane": str(ego_lane),
         "closure_kind": c.kind if c else "none",
         "closure_lanes": ",".join(map(str, c.lanes)) if c and c.lanes else "none",
-        "closure_s_start": f"{c.s_start:.1f}" if c else "nan", "closure_s_full": f"{c.s_full:.1f}" if c else "nan",
+        "closure_s_start": f"{c.s_start:.1f}" if c else "nan",
+        "closure_s_full": f"{c.s_full:.1f}" if c else "nan",
         "closure_s_end": f"{c.s_end:.1f}" if c else "nan",
-        "closure_d_lo": f"{c.d_lo:.2f}" if c else "nan", "closure_d_hi": f"{c.d_hi:.2f}" if c else "nan",
+        "closure_d_lo": f"{c.d_lo:.2f}" if c else "nan",
+        "closure_d_hi": f"{c.d_hi:.2f}" if c else "nan",
         **info,
     }
     return Scenario(
-        spec, road, road_curvature(road), limit, shift, closures, slow_zones, traffic_slow, tuple(lay.statics),
-        tuple(lay.actors), traffic, ego_lane, EGO_S0, n_frames, subtype, info,
+        spec,
+        road,
+        road_curvature(road),
+        limit,
+        shift,
+        closures,
+        slow_zones,
+        traffic_slow,
+        tuple(lay.statics),
+        tuple(lay.actors),
+        traffic,
+        ego_lane,
+        EGO_S0,
+        n_frames,
+        subtype,
+        info,
     )

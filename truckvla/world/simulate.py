@@ -47,9 +47,13 @@ def simulate_scenario(scn: Scenario) -> Drive:
     v_profile, k_ahead = _traffic_profiles(scn)
     n_lanes = scn.road.n_lanes
     masks = [np.isin(np.arange(n_lanes), c.lanes) for c in scn.closures]
-    closed = [(m, c.s_start - 250.0, c.s_end + 30.0) for m, c in zip(masks, scn.closures, strict=True) if c.lanes]
+    closed = [
+        (m, c.s_start - 250.0, c.s_end + 30.0) for m, c in zip(masks, scn.closures, strict=True) if c.lanes
+    ]
     obstacles = [(m, c.s_start) for m, c in zip(masks, scn.closures, strict=True) if c.lanes]
-    traffic = Traffic(scn.traffic, n_lanes, scn.road.lane_width, scn.shift, v_profile, k_ahead, DS, closed, obstacles)
+    traffic = Traffic(
+        scn.traffic, n_lanes, scn.road.lane_width, scn.shift, v_profile, k_ahead, DS, closed, obstacles
+    )
 
     g = driver.geom
     L1 = g.wheelbase
@@ -58,9 +62,15 @@ def simulate_scenario(scn: Scenario) -> Drive:
     s0 = scn.ego_s0
     k0 = float(np.interp(s0, scn.road.s, scn.kappa))
     yaw0 = float(np.interp(s0, scn.road.s, scn.road.heading))
-    e = EgoState(s=s0, d=driver.d_ref(0.0, s0), yaw=yaw0,
-                 yaw2=yaw0 - (steady_articulation(k0, g) if truck else 0.0),
-                 v=driver.initial_speed(), acc=0.0, steer=math.atan(k0 * L1))
+    e = EgoState(
+        s=s0,
+        d=driver.d_ref(0.0, s0),
+        yaw=yaw0,
+        yaw2=yaw0 - (steady_articulation(k0, g) if truck else 0.0),
+        v=driver.initial_speed(),
+        acc=0.0,
+        steer=math.atan(k0 * L1),
+    )
     lim = driver.lim
     tau_a, tau_s = TAU_ACCEL[spec.vehicle], style.steer_lag
     dt = DT / SUBSTEPS
@@ -124,13 +134,25 @@ def _drive(scn, style, ego, t_s, d) -> Drive:
         yaw = _wrap(th + np.arctan2(dd, np.maximum(ds, 0.05)))
         p = scn.traffic
         for j in range(t_s.shape[1]):
-            actors.append(Actor(p.kind[j], np.stack([tx[:, j], ty[:, j], yaw[:, j]], 1),
-                                tuple(float(v) for v in p.size[j]), tuple(int(v) for v in p.color[j])))
+            actors.append(
+                Actor(
+                    p.kind[j],
+                    np.stack([tx[:, j], ty[:, j], yaw[:, j]], 1),
+                    tuple(float(v) for v in p.size[j]),
+                    tuple(int(v) for v in p.color[j]),
+                )
+            )
     info = dict(scn.info)
-    info.update({
-        "driver_headway_s": f"{style.headway:.2f}", "driver_lc_duration_s": f"{style.lc_duration:.2f}",
-        "driver_comfort_decel_mps2": f"{style.b_comf:.2f}", "driver_berth_m": f"{style.berth:.2f}",
-        "driver_reaction_s": f"{style.reaction:.2f}", "mass_kg": f"{style.mass:.0f}",
-        "world_seed": str(scn.spec.seed), "duration_s": f"{scn.spec.duration_s:.1f}",
-    })
+    info.update(
+        {
+            "driver_headway_s": f"{style.headway:.2f}",
+            "driver_lc_duration_s": f"{style.lc_duration:.2f}",
+            "driver_comfort_decel_mps2": f"{style.b_comf:.2f}",
+            "driver_berth_m": f"{style.berth:.2f}",
+            "driver_reaction_s": f"{style.reaction:.2f}",
+            "mass_kg": f"{style.mass:.0f}",
+            "world_seed": str(scn.spec.seed),
+            "duration_s": f"{scn.spec.duration_s:.1f}",
+        }
+    )
     return Drive(scn.spec, road, np.arange(n) * DT, ego_out, trailer_yaw, scn.statics, tuple(actors), info)

@@ -7,11 +7,12 @@ the lane centres with a quintic blend during a lane change. The ego takes part a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-MOBIL_EVERY = 5  # ticks between lane-change decisions (0.5 s at 10 Hz)
+MOBIL_EVERY = 10  # ticks between lane-change decisions (1 s at 10 Hz)
 
 
 def smoothstep5(u):
@@ -23,8 +24,48 @@ def smoothstep5(u):
 def idm_accel(v, v0, gap, dv, T, a, b, s0):
     """Intelligent Driver Model (Treiber et al. 2000); gap = inf for a free road, dv = v - v_leader."""
     s_star = s0 + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a * b)))
+    r = v / np.maximum(v0, 0.1)
+    r *= r
     inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-    return a * (1.0 - (v / np.maximum(v0, 0.1)) ** 4 - inter)
+    return a * (1.0 - r * r - inter)
+
+
+def acc_accel(v, v0, gap, v_lead, a_lead, T, a, b, s0, coolness=0.99):
+    """ACC model (Kesting, Treiber, Helbing 2010): IDM blended with the constant-acceleration
+    heuristic, so a vehicle cutting in at a short but stable gap does not cause emergency braking."""
+    free = ~np.isfinite(gap)
+    g = np.where(free, 1e6, np.maximum(gap, 0.1))
+    dv = v - v_lead
+    s_star = s0 + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a * b)))
+    r = v / np.maximum(v0, 0.1)
+    r *= r
+    a_idm = a * (1.0 - r * r - np.where(free, 0.0, (s_star / g) ** 2))
+    al = np.minimum(a_lead, a)
+    denom = v_lead * v_lead - 2.0 * g * al
+    ok = (v_lead * dv <= -2.0 * g * al) & (denom > 1e-6)
+    cah = np.where(ok, v * v * al / np.maximum(denom, 1e-6), al - np.maximum(dv, 0.0) ** 2 / (2.0 * g))
+    blend = (1 - coolness) * a_idm + coolness * (cah + b * np.tanh((a_idm - cah) / b))
+    return np.where(free | (a_idm >= cah), a_idm, blend)
+
+
+def acc_accel_scalar(v, v0, gap, v_lead, a_lead, T, a, b, s0, coolness=0.99) -> float:
+    """acc_accel for one vehicle, in plain floats (the ego driver's inner loop)."""
+    s_star = s0 + max(0.0, v * T + v * (v - v_lead) / (2.0 * math.sqrt(a * b)))
+    r = (v / max(v0, 0.1)) ** 2
+    if not math.isfinite(gap):
+        return a * (1.0 - r * r)
+    g = max(gap, 0.1)
+    a_idm = a * (1.0 - r * r - (s_star / g) ** 2)
+    al = min(a_lead, a)
+    dv = v - v_lead
+    denom = v_lead * v_lead - 2.0 * g * al
+    if v_lead * dv <= -2.0 * g * al and denom > 1e-6:
+        cah = v * v * al / denom
+    else:
+        cah = al - max(dv, 0.0) ** 2 / (2.0 * g)
+    if a_idm >= cah:
+        return a_idm
+    return (1 - coolness) * a_idm + coolness * (cah + b * math.tanh((a_idm - cah) / b))
 
 
 @dataclass(frozen=True)
@@ -89,7 +130,9 @@ class Traffic:
     in the next stretch). `closed` lists (lane mask, s_lo, s_hi) where lanes may not be entered;
     `obstacles` lists (lane mask, s) where a lane ends (a stopped "leader" for IDM)."""
 
-    def __init__(self, init: TrafficInit, n_lanes, lane_width, shift, v_profile, kappa_ahead, ds, closed, obstacles):
+    def __init__(
+        self, init: TrafficInit, n_lanes, lane_width, shift, v_profile, kappa_ahead, ds, closed, obstacles
+    ):
         self.p = init
         self.n = n = len(init.s)
         self.n_lanes, self.w, self.ds = n_lanes, lane_width, ds
@@ -108,7 +151,7 @@ class Traffic:
         self.tick = 0
         self.rows = np.arange(n)
         # the ego's row is appended at index n
-        self._S, self._F, self._R, self._V = (np.zeros(n + 1) for _ in range(4))
+        self._S, self._F, self._R, self._V, self._A = (np.zeros(n + 1) for _ in range(5))
         self.d = self._lateral()
 
     def _idx(self, s):
@@ -147,14 +190,18 @@ class Traffic:
         behind = S[None, :] < self.s[:, None]
         lead_gap = R[None, :] - F[:n, None]
         lag_gap = R[:n, None] - F[None, :]
+        A = self._A
+        A[:n], A[n] = self.acc, ego.acc
         gap, j = _nearest((occ[self.lane] | occ[self.tgt]) & ahead, lead_gap)
         vl = np.where(np.isfinite(gap), V[j], self.v)
+        al = np.where(np.isfinite(gap), A[j], 0.0)
         for mask, s_obs in self.obstacles:
             g_obs = np.where((self.s < s_obs) & (mask[self.lane] | mask[self.tgt]), s_obs - F[:n], np.inf)
             vl = np.where(g_obs < gap, 0.0, vl)
+            al = np.where(g_obs < gap, 0.0, al)
             gap = np.minimum(gap, g_obs)
         v0 = self.desired_speed(t)
-        acc = idm_accel(self.v, v0, gap, self.v - vl, p.T, p.a, p.b, p.s0)
+        acc = acc_accel(self.v, v0, gap, vl, al, p.T, p.a, p.b, p.s0)
         self.acc = np.minimum(np.maximum(acc, -p.b_max), p.a)
         if self.tick % MOBIL_EVERY == 0:
             self._mobil(t, occ, ahead, behind, lead_gap, lag_gap, v0, ego)
@@ -190,13 +237,18 @@ class Traffic:
             v_lead = np.where(np.isfinite(g_lead), V[jl], self.v)
             g_fol, jf = _nearest(occ[newc] & behind, lag_gap)
             has_fol = np.isfinite(g_fol)
-            a_new = idm_accel(self.v, v0, g_lead, self.v - v_lead, p.T, p.a, p.b, p.s0)
+            a_lead = np.where(np.isfinite(g_lead), acc_all[jl], 0.0)
+            a_new = acc_accel(self.v, v0, g_lead, v_lead, a_lead, p.T, p.a, p.b, p.s0)
             vf = V[jf]
-            a_fol_new = np.where(has_fol, idm_accel(vf, v0_all[jf], g_fol, vf - self.v, T[jf], a[jf], b[jf], s0[jf]), 0.0)
+            a_fol_new = np.where(
+                has_fol, acc_accel(vf, v0_all[jf], g_fol, self.v, self.acc, T[jf], a[jf], b[jf], s0[jf]), 0.0
+            )
             a_fol_old = np.where(has_fol, acc_all[jf], 0.0)
             ego_behind = has_fol & (jf == n)
             safe = (a_fol_new > np.where(ego_behind, -1.0, -2.0)) & (g_lead > p.s0 + 0.3 * self.v)
-            safe &= ~has_fol | (g_fol > np.where(ego_behind, 5.0 + 0.8 * ego.v, p.s0[np.minimum(jf, n - 1)] + 0.3 * vf))
+            safe &= ~has_fol | (
+                g_fol > np.where(ego_behind, 5.0 + 0.8 * ego.v, p.s0[np.minimum(jf, n - 1)] + 0.3 * vf)
+            )
             bias = np.where(self.truck, 0.4, 0.15) * direction  # keep right: moving left costs
             gain = a_new - self.acc + p.polite * (a_fol_new - a_fol_old) - 0.2 - bias
             gain = np.where(forced & (direction == p.cut_dir), np.inf, gain)

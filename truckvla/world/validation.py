@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from truckvla.world.road import paved_bounds, road_curvature, to_road
-from truckvla.world.types import Drive, TruckGeometry
+from truckvla.world.scenarios import Scenario, closure_band
+from truckvla.world.types import CarGeometry, Drive, TruckGeometry
 from truckvla.world.vehicles import (
     box_outline,
     boxes_overlap,
@@ -50,8 +51,9 @@ def _actor_boxes(actors) -> np.ndarray:
     return np.concatenate([poses, np.broadcast_to(half, poses.shape[:2] + (2,))], -1)
 
 
-def drive_checks(drive: Drive, scn, margin: float = 0.15) -> dict:
-    """Counts of frames with a violation (all should be 0) and the worst margins seen."""
+def drive_checks(drive: Drive, scn: Scenario, margin: float = 0.15) -> dict:
+    """Frames with a violation (closure, off the pavement, touching an object or traffic: all should be
+    0) and the extremes of the dynamics (max decel, lateral accel, speed) next to the vehicle limits."""
     boxes = ego_boxes(drive)
     n, k = boxes.shape[:2]
     s_vcp, _ = ego_road_coords(drive)
@@ -59,8 +61,6 @@ def drive_checks(drive: Drive, scn, margin: float = 0.15) -> dict:
     ps, pd = to_road(drive.road, pts[..., 0], pts[..., 1], np.repeat(s_vcp[:, None], pts.shape[1], 1))
     out = {}
     closed = np.zeros(n, dtype=bool)
-    from truckvla.world.scenarios import closure_band
-
     for c in scn.closures:
         lo, hi = closure_band(scn, c, ps)
         inside = (ps >= c.s_full) & (ps <= c.s_end) & (pd > lo) & (pd < hi)
@@ -81,7 +81,9 @@ def drive_checks(drive: Drive, scn, margin: float = 0.15) -> dict:
         hit |= boxes_overlap(boxes[:, :, None, :], sb[:, None], margin / 2).any((1, 2))
     out["object_frames"] = int(hit.sum())
     tb = _actor_boxes(moving)
-    out["traffic_frames"] = int(boxes_overlap(boxes[:, :, None, :], tb[:, None]).any((1, 2)).sum()) if tb.size else 0
+    out["traffic_frames"] = (
+        int(boxes_overlap(boxes[:, :, None, :], tb[:, None]).any((1, 2)).sum()) if tb.size else 0
+    )
     lim = limits_for(drive.spec.vehicle)
     v = drive.ego[:, 3]
     acc = np.diff(v) / np.diff(drive.t)
@@ -145,8 +147,6 @@ def off_tracking(drive: Drive) -> np.ndarray:
     truck = drive.spec.vehicle == "truck"
     s_vcp, _ = ego_road_coords(drive)
     g = TruckGeometry() if truck else None
-    from truckvla.world.types import CarGeometry
-
     wheelbase = g.wheelbase if truck else CarGeometry().wheelbase
     front = steer_axle_xy(drive.ego[:, :3], wheelbase)
     rear = trailer_axle_xy(drive.ego[:, :3], drive.trailer_yaw, g) if truck else drive.ego[:, :2]
@@ -162,8 +162,12 @@ def _stats(x) -> dict:
     x = np.asarray(x, dtype=float)
     if x.size == 0:
         return {"n": 0, "mean": float("nan"), "p10": float("nan"), "p90": float("nan")}
-    return {"n": int(x.size), "mean": float(x.mean()), "p10": float(np.percentile(x, 10)),
-            "p90": float(np.percentile(x, 90))}
+    return {
+        "n": int(x.size),
+        "mean": float(x.mean()),
+        "p10": float(np.percentile(x, 10)),
+        "p90": float(np.percentile(x, 90)),
+    }
 
 
 def world_validation(drives: list[Drive]) -> dict:
@@ -196,16 +200,21 @@ def plot_world_validation(report: dict, path_png) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [("lane_change_s", "lane change (s)"), ("max_decel_mps2", "max decel per drive (m/s²)"),
-              ("work_zone_clearance_m", "clearance to devices (m)"), ("off_tracking_m", "off-tracking on curves (m)")]
+    panels = [
+        ("lane_change_s", "lane change (s)"),
+        ("max_decel_mps2", "max decel per drive (m/s²)"),
+        ("work_zone_clearance_m", "clearance to devices (m)"),
+        ("off_tracking_m", "off-tracking on curves (m)"),
+    ]
     fig, axes = plt.subplots(1, 4, figsize=(12, 3))
     vehicles = [v for v in ("truck", "car") if v in report]
     for ax, (key, title) in zip(axes, panels, strict=True):
         for i, v in enumerate(vehicles):
             st = report[v][key]
             ax.bar(i, st["mean"], color=("tab:orange", "tab:blue")[i], alpha=0.8)
-            ax.errorbar(i, st["mean"], yerr=[[st["mean"] - st["p10"]], [st["p90"] - st["mean"]]], color="k",
-                        capsize=4)
+            ax.errorbar(
+                i, st["mean"], yerr=[[st["mean"] - st["p10"]], [st["p90"] - st["mean"]]], color="k", capsize=4
+            )
         ax.set_xticks(range(len(vehicles)), vehicles)
         ax.set_title(title, fontsize=9)
     fig.suptitle("embedded world: truck vs car (mean, p10-p90)", fontsize=10)

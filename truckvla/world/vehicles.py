@@ -19,6 +19,7 @@ from truckvla.world.types import CarGeometry, TruckGeometry
 
 G = 9.81
 RHO_AIR = 1.2  # kg/m^3
+_TRUCK, _CAR = TruckGeometry(), CarGeometry()
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ def trailer_yaw_rate(v: float, yaw_rate1: float, articulation: float, c: float, 
     return (v * math.sin(articulation) + c * yaw_rate1 * math.cos(articulation)) / l2
 
 
-def step_truck(state, v: float, steer: float, dt: float, geom: TruckGeometry = TruckGeometry()):
+def step_truck(state, v: float, steer: float, dt: float, geom: TruckGeometry = _TRUCK):
     """One explicit midpoint step of (x, y, theta1, theta2) in the world frame; VCP = drive axle."""
     x, y, th1, th2 = state
     w1 = v * math.tan(steer) / geom.wheelbase
@@ -96,7 +97,7 @@ def step_truck(state, v: float, steer: float, dt: float, geom: TruckGeometry = T
     return (x + v * math.cos(th1m) * dt, y + v * math.sin(th1m) * dt, th1 + w1 * dt, th2 + w2m * dt)
 
 
-def step_car(state, v: float, steer: float, dt: float, geom: CarGeometry = CarGeometry()):
+def step_car(state, v: float, steer: float, dt: float, geom: CarGeometry = _CAR):
     """One midpoint step of (x, y, theta) in the world frame; VCP = rear axle."""
     x, y, th = state
     w = v * math.tan(steer) / geom.wheelbase
@@ -149,11 +150,15 @@ def footprint_boxes(ego: np.ndarray, trailer_yaw: np.ndarray | None, vehicle: st
     g = TruckGeometry()
     front, rear = g.wheelbase + g.tractor_front_overhang, g.tractor_rear_overhang
     tc = ego[:, :2] + 0.5 * (front - rear) * _fwd(yaw)
-    tractor = np.concatenate([tc, yaw[:, None], np.broadcast_to([0.5 * (front + rear), 0.5 * g.width], (len(ego), 2))], -1)
+    tractor = np.concatenate(
+        [tc, yaw[:, None], np.broadcast_to([0.5 * (front + rear), 0.5 * g.width], (len(ego), 2))], -1
+    )
     ty = np.asarray(trailer_yaw, dtype=float)
     kp = kingpin_xy(ego, g)
     trc = kp + (g.trailer_front_overhang - 0.5 * g.trailer_length) * _fwd(ty)
-    trailer = np.concatenate([trc, ty[:, None], np.broadcast_to([0.5 * g.trailer_length, 0.5 * g.width], (len(ego), 2))], -1)
+    trailer = np.concatenate(
+        [trc, ty[:, None], np.broadcast_to([0.5 * g.trailer_length, 0.5 * g.width], (len(ego), 2))], -1
+    )
     return np.stack([tractor, trailer], 1)
 
 
@@ -168,7 +173,9 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     lft = np.stack([-f[..., 1], f[..., 0]], -1)
     hl, hw = boxes[..., 3:4], boxes[..., 4:5]
     c = boxes[..., :2]
-    return np.stack([c + hl * f + hw * lft, c - hl * f + hw * lft, c - hl * f - hw * lft, c + hl * f - hw * lft], -2)
+    return np.stack(
+        [c + hl * f + hw * lft, c - hl * f + hw * lft, c - hl * f - hw * lft, c + hl * f - hw * lft], -2
+    )
 
 
 def box_outline(boxes: np.ndarray, per_side: int = 6) -> np.ndarray:
