@@ -65,6 +65,49 @@ split:
     - targeted
     - general
 
+expert:                  # the flow-matching action expert (sized by bench/train.py; see README)
+  d_model: 128
+  n_layers: 2
+  n_heads: 4
+  ffn_mult: 4
+  n_fourier: 8
+  sample_steps: 10       # Euler steps K over flow time [0, 1]
+
+base:                    # the car-pretrained expert ("off-the-shelf" model)
+  corpus: car
+  train:
+    steps: 900
+    batch_size: 32
+    lr: 1.0e-3
+    weight_decay: 0.01
+    warmup_steps: 50
+    min_lr_ratio: 0.05
+    grad_clip: 1.0
+    tau_schedule: beta
+    val_every: 300
+    val_max_windows: 100
+    checkpoint_every: 100
+    seed: 1
+    val_seed: 12345
+    threads: 0
+
+sft:                     # Targeted / General / General->Targeted truck SFT, all from Base
+  train:                 # the common update budget: every SFT and sweep run uses exactly this
+    steps: 300
+    batch_size: 32
+    lr: 5.0e-4
+    weight_decay: 0.01
+    warmup_steps: 20
+    min_lr_ratio: 0.05
+    grad_clip: 1.0
+    tau_schedule: beta
+    val_every: 100
+    val_max_windows: 100
+    checkpoint_every: 100
+    seed: 2
+    val_seed: 12345
+    threads: 0
+
 profiles:
   smoke:                 # the test suite's end-to-end profile: a few minutes
     synth:

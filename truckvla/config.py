@@ -131,11 +131,77 @@ class SplitConfig:
 
 
 @dataclass(frozen=True)
+class ExpertConfig:
+    """The flow-matching action expert (truckvla.expert); a checkpoint records it and refuses others."""
+
+    d_model: int  # width of the 64 per-waypoint action tokens
+    n_layers: int  # blocks of self-attention (action tokens), cross-attention (context), MLP
+    n_heads: int  # attention heads; must divide d_model
+    ffn_mult: int  # MLP hidden width = ffn_mult * d_model
+    n_fourier: int  # Fourier frequencies per scalar input (accel, curvature, flow time)
+    sample_steps: int  # Euler steps K of the sampler on an even grid over flow time [0, 1]
+
+    def __post_init__(self):
+        for name in ("d_model", "n_layers", "n_heads", "ffn_mult", "n_fourier", "sample_steps"):
+            _positive(name, getattr(self, name))
+        if self.d_model % self.n_heads:
+            raise ValueError(f"n_heads: must divide d_model={self.d_model}, got {self.n_heads}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run of the expert (truckvla.training): optimizer, schedule, budget, validation."""
+
+    steps: int  # the update budget: optimizer steps of the run (the same for every SFT and sweep run)
+    batch_size: int  # windows per step
+    lr: float  # peak AdamW learning rate
+    weight_decay: float  # AdamW decoupled weight decay
+    warmup_steps: int  # linear warm-up from 0, then cosine decay to min_lr_ratio * lr at `steps`
+    min_lr_ratio: float  # floor of the cosine schedule, as a share of lr
+    grad_clip: float  # max global gradient norm; 0 disables clipping
+    tau_schedule: Literal["beta", "uniform"]  # training flow time: 0.999 (1 - u), u ~ Beta(1.5, 1) or U(0, 1)
+    val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
+    val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
+    checkpoint_every: int  # write the resumable last checkpoint every n steps (and at the end)
+    seed: int  # step s's batch, noise and flow times come from (seed, s): resumable, reproducible
+    val_seed: int  # seed of the fixed validation noise (the same for every model: matched noise)
+    threads: int  # torch CPU threads; 0 = one per core
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "lr", "val_every", "checkpoint_every"):
+            _positive(name, getattr(self, name))
+        for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
+            _non_negative(name, getattr(self, name))
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
+        if self.warmup_steps >= self.steps:
+            raise ValueError(f"warmup_steps: must be < steps={self.steps}, got {self.warmup_steps}")
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """Stage `base`: the passenger-car pretrained expert (the embedded default's off-the-shelf model)."""
+
+    corpus: str  # training corpus of the manifest (its train split trains, its val split selects)
+    train: TrainConfig
+
+
+@dataclass(frozen=True)
+class SFTConfig:
+    """Stage `sft`: Targeted, General and General->Targeted truck SFT, all starting from Base."""
+
+    train: TrainConfig  # the common update budget of every SFT run (the sweep reuses it unchanged)
+
+
+@dataclass(frozen=True)
 class Params:
     profile: Literal["smoke", "default", "paper"]  # the active profile
     synth: SynthConfig
     ingest: IngestConfig
     split: SplitConfig
+    expert: ExpertConfig
+    base: BaseConfig
+    sft: SFTConfig
 
 
 def load_params(path: str | Path = "params.yaml", profile: str | None = None) -> Params:

@@ -1,0 +1,185 @@
+"""The flow-matching action expert: a small transformer over 64 per-waypoint action tokens.
+
+Inputs and outputs
+------------------
+* ``x``: the noisy normalized action state ``[N, 64, 2]`` (accel, curvature; see truckvla.actions);
+* ``tau``: flow time ``[N]`` (or a scalar) in [0, 1]; 0 is pure noise, 1 the data end;
+* the context: cached frozen-backbone tokens ``z`` ``[B, M, C]`` (any number M of tokens of width C,
+  e.g. image and ego-history tokens from the embed cache), or a :class:`ContextMemory` made from
+  them once by :meth:`ActionExpert.encode_context` and reused over all Euler steps;
+* output: the flow velocity ``v`` ``[N, 64, 2]`` and, on request, the final hidden states ``h``
+  ``[N, 64, d_model]`` (what FVS and the final-action residual condition on).
+
+``N`` may be a multiple ``G`` of the context batch ``B``: rows ``b*G .. b*G+G-1`` of ``x`` are ``G``
+candidates for window ``b`` (best-of-16 sampling). The context is then *logically* repeated G
+times without being copied: the cross-attention folds the candidates into the query axis of their
+window (``[B, G*64, d]`` queries against ``[B, M, d]`` keys), which is exactly the repeated-context
+result because every query attends independently.
+
+Architecture (like Alpamayo's action expert, scaled to a CPU)
+------------------------------------------------------------
+* in-projection, per waypoint i: Fourier features ``[s, sin(w_j s), cos(w_j s)]`` of its normalized
+  acceleration, curvature and the flow time tau, concatenated, through a 2-layer MLP to ``d_model``,
+  plus a learned per-waypoint position embedding;
+* trainable context projection: LayerNorm -> Linear(C -> d) -> LayerNorm over the cached tokens
+  (the frozen backbone has no trainable weights; this is where the expert adapts to it);
+* ``n_layers`` pre-norm blocks: self-attention over the 64 action tokens, cross-attention to the
+  projected context, a GELU MLP of width ``ffn_mult * d``; each block's cross-attention keys/values
+  are computed once per context (:class:`ContextMemory`), not once per Euler step;
+* final LayerNorm (its output is ``h``) and an out-projection to 2 per waypoint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from truckvla.actions import N_FUTURE
+from truckvla.config import ExpertConfig
+
+ACTION_DIM = 2
+
+__all__ = ["ACTION_DIM", "ActionExpert", "ContextMemory", "ExpertOutput", "fourier_features"]
+
+
+class ContextMemory(NamedTuple):
+    """The context projected once: per block the cross-attention keys and values [B, heads, M, hd]."""
+
+    kv: tuple[tuple[Tensor, Tensor], ...]
+
+    @property
+    def batch(self) -> int:
+        return self.kv[0][0].shape[0]
+
+
+class ExpertOutput(NamedTuple):
+    velocity: Tensor  # [N, 64, 2]
+    hidden: Tensor | None  # [N, 64, d_model] final hidden states, when asked for
+
+
+def fourier_features(s: Tensor, freqs: Tensor) -> Tensor:
+    """[..., ] scalars -> [..., 1 + 2F]: the value, then sin and cos at each angular frequency."""
+    ang = s.unsqueeze(-1) * freqs
+    return torch.cat((s.unsqueeze(-1), ang.sin(), ang.cos()), -1)
+
+
+class _Block(nn.Module):
+    def __init__(self, d: int, n_heads: int, ffn_mult: int):
+        super().__init__()
+        self.n_heads = n_heads
+        self.norm_self = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.out_self = nn.Linear(d, d)
+        self.norm_cross = nn.LayerNorm(d)
+        self.q_cross = nn.Linear(d, d)
+        self.kv_cross = nn.Linear(d, 2 * d)
+        self.out_cross = nn.Linear(d, d)
+        self.norm_mlp = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, ffn_mult * d), nn.GELU(approximate="tanh"), nn.Linear(ffn_mult * d, d))
+
+    def _heads(self, t: Tensor) -> Tensor:  # [B, L, d] -> [B, H, L, hd]
+        b, n, d = t.shape
+        return t.view(b, n, self.n_heads, d // self.n_heads).transpose(1, 2)
+
+    @staticmethod
+    def _merge(t: Tensor) -> Tensor:  # [B, H, L, hd] -> [B, L, d]
+        b, h, n, hd = t.shape
+        return t.transpose(1, 2).reshape(b, n, h * hd)
+
+    def memory(self, m: Tensor) -> tuple[Tensor, Tensor]:
+        k, v = self.kv_cross(m).chunk(2, -1)
+        return self._heads(k), self._heads(v)
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
+        n, length, d = x.shape
+        q, k, v = self.qkv(self.norm_self(x)).chunk(3, -1)
+        att = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
+        x = x + self.out_self(self._merge(att))
+        # Cross-attention: the G candidates of each window share its keys/values (folded into queries).
+        mk, mv = kv
+        b = mk.shape[0]
+        q = self.q_cross(self.norm_cross(x)).reshape(b, (n // b) * length, d)
+        att = self._merge(F.scaled_dot_product_attention(self._heads(q), mk, mv))
+        x = x + self.out_cross(att).reshape(n, length, d)
+        return x + self.mlp(self.norm_mlp(x))
+
+
+class ActionExpert(nn.Module):
+    """v_phi(x_tau, tau, z): see the module docstring. Built from an ExpertConfig and the context width."""
+
+    def __init__(self, cfg: ExpertConfig, context_dim: int, horizon: int = N_FUTURE):
+        super().__init__()
+        self.cfg, self.context_dim, self.horizon = cfg, context_dim, horizon
+        d = cfg.d_model
+        # Angular frequencies: actions are ~N(0, 1) (longest period 8 covers +-4 sigma), tau in [0, 1].
+        action_freqs = math.pi / 4 * 2.0 ** torch.arange(cfg.n_fourier, dtype=torch.float32)
+        time_freqs = math.pi * 2.0 ** torch.arange(cfg.n_fourier, dtype=torch.float32) / 2
+        self.register_buffer("action_freqs", action_freqs, persistent=False)
+        self.register_buffer("time_freqs", time_freqs, persistent=False)
+        n_feat = 3 * (1 + 2 * cfg.n_fourier)
+        self.in_proj = nn.Sequential(nn.Linear(n_feat, d), nn.SiLU(), nn.Linear(d, d))
+        self.pos = nn.Parameter(torch.randn(horizon, d) * 0.02)
+        self.ctx_proj = nn.Sequential(nn.LayerNorm(context_dim), nn.Linear(context_dim, d), nn.LayerNorm(d))
+        self.blocks = nn.ModuleList(_Block(d, cfg.n_heads, cfg.ffn_mult) for _ in range(cfg.n_layers))
+        self.norm_out = nn.LayerNorm(d)
+        self.out_proj = nn.Linear(d, ACTION_DIM)
+
+    # -- description ---------------------------------------------------------------------------
+
+    def spec(self) -> dict:
+        """Everything that fixes the parameter shapes: saved with checkpoints and compared on load."""
+        return {"expert": asdict(self.cfg), "context_dim": self.context_dim, "horizon": self.horizon}
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def flops_per_sample(self, n_context: int) -> int:
+        """Multiply-adds x 2 of one forward pass for one action sequence (matmuls and attention only),
+        with the context projected once per sample (training: one velocity per context)."""
+        d, f, length, m = self.cfg.d_model, self.cfg.ffn_mult, self.horizon, n_context
+        n_feat = 3 * (1 + 2 * self.cfg.n_fourier)
+        per_token = n_feat * d + d * d + self.n_layers_macs(d, f, length, m) + d * ACTION_DIM
+        context = m * self.context_dim * d + self.cfg.n_layers * m * 2 * d * d
+        return 2 * (length * per_token + context)
+
+    def n_layers_macs(self, d: int, f: int, length: int, m: int) -> int:
+        # per action token and block: qkv + out (4d^2), cross q + out (2d^2), mlp (2 f d^2),
+        # attention scores and mixing: self 2*length*d, cross 2*m*d
+        return self.cfg.n_layers * ((6 + 2 * f) * d * d + 2 * length * d + 2 * m * d)
+
+    # -- forward -------------------------------------------------------------------------------
+
+    def encode_context(self, context: Tensor) -> ContextMemory:
+        """[B, M, C] cached tokens -> the per-block cross-attention keys/values (once per context)."""
+        if context.dim() != 3 or context.shape[-1] != self.context_dim:
+            raise ValueError(f"context must be [B, M, {self.context_dim}], got {tuple(context.shape)}")
+        m = self.ctx_proj(context)
+        return ContextMemory(tuple(block.memory(m) for block in self.blocks))
+
+    def forward(self, x: Tensor, tau: Tensor | float, context: Tensor | ContextMemory,
+                return_hidden: bool = False) -> ExpertOutput:
+        if x.dim() != 3 or x.shape[1:] != (self.horizon, ACTION_DIM):
+            raise ValueError(f"x must be [N, {self.horizon}, {ACTION_DIM}], got {tuple(x.shape)}")
+        memory = context if isinstance(context, ContextMemory) else self.encode_context(context)
+        n = x.shape[0]
+        if n % memory.batch:
+            raise ValueError(f"x batch {n} must be a multiple of the context batch {memory.batch}")
+        tau = torch.as_tensor(tau, dtype=x.dtype, device=x.device).expand(n)
+        feats = torch.cat(
+            (
+                fourier_features(x[..., 0], self.action_freqs),
+                fourier_features(x[..., 1], self.action_freqs),
+                fourier_features(tau, self.time_freqs).unsqueeze(1).expand(n, self.horizon, -1),
+            ),
+            -1,
+        )
+        hid = self.in_proj(feats) + self.pos
+        for block, kv in zip(self.blocks, memory.kv, strict=True):
+            hid = block(hid, kv)
+        hid = self.norm_out(hid)
+        return ExpertOutput(self.out_proj(hid), hid if return_hidden else None)
