@@ -65,6 +65,17 @@ split:
     - targeted
     - general
 
+embed:                   # the frozen backbone and its context cache (see README "Backbones")
+  backbone: efficientnet_lite0   # EfficientNet-Lite0, ImageNet weights from a pip package
+  grid: 2                # 2x2 image tokens per image: 16 images x 4 + 16 history = 80 tokens
+  dim: 128               # token width after the fixed, seeded orthogonal reduction (fp16: 20 KB/window)
+  seed: 0                # seeds the reduction; part of the backbone id (the cache key)
+  input_height: 96       # backbone input; other image sizes are resized (synth renders 128x96)
+  input_width: 128
+  batch_windows: 16      # windows per worker task
+  shard_windows: 1024    # windows per safetensors shard
+  workers: 0             # processes of one torch thread each; 0 = one per CPU core
+
 expert:                  # the flow-matching action expert (sized by bench/train.py; see README)
   d_model: 128
   n_layers: 2
@@ -86,6 +97,7 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
     tau_schedule: beta
     val_every: 300
     val_max_windows: 100
+    val_samples: 1
     checkpoint_every: 100
     seed: 1
     val_seed: 12345
@@ -103,8 +115,47 @@ sft:                     # Targeted / General / General->Targeted truck SFT, all
     tau_schedule: beta
     val_every: 100
     val_max_windows: 100
+    val_samples: 1
     checkpoint_every: 100
     seed: 2
+    val_seed: 12345
+    threads: 0
+
+fvs:                     # Stage II on the frozen sft-targeted expert: FVS and the final-action residual
+  alpha: 1.0             # steering strength: x_{k+1} = x_k + dtau (v_k + alpha dv_k); 0 = the SFT sampler
+  lambda_b: 1.0          # bridge loss weight
+  lambda_t: 1.0          # trajectory imitation loss weight
+  lambda_nr: 1.0         # no-regression hinge weight
+  beta: 0.5              # bridge target eta beta ((x* - x_k) / max(R_k, R_min) - v_k)
+  R_min: 0.1             # floor of the remaining flow time R_k (one Euler step at K = 10)
+  regularization: 0.01   # weight of the mean squared correction (dv for FVS, delta for the residual)
+  traj_action_weight: 1.0    # imitation error E: mean squared normalized action error ...
+  traj_position_weight: 0.5  # ... + this x mean position error of the decoded trajectory (m)
+  eta_quantile: 0.9      # difficulty eta = clip(frozen ADE / its training-set 90th percentile, 0, 1)
+  eta_max_windows: 256   # training windows that percentile is computed on; 0 = all
+  far_bound: 1.0         # final-action residual: |delta| <= far_bound (normalized action units)
+  n_fourier: 4           # Fourier frequencies of tau in FVS's input
+  gradient: detached     # exact (through the frozen expert's Jacobian) or detached (cheaper); bench/fvs.py
+  mlp:                   # FVS-MLP size; the residual's hidden width is solved to the same parameter count
+    width: 64
+    layers: 2
+  transformer:           # FVS-Transformer size; the residual's ffn width is solved likewise
+    width: 32
+    layers: 1
+    heads: 4
+    ffn_width: 64
+  train:                 # the same data, optimizer and update budget for all four models
+    steps: 60
+    batch_size: 16
+    lr: 2.0e-3
+    weight_decay: 0.01
+    warmup_steps: 5
+    min_lr_ratio: 0.1
+    grad_clip: 1.0
+    val_every: 30
+    val_max_windows: 100
+    val_samples: 1
+    seed: 3
     val_seed: 12345
     threads: 0
 
@@ -129,6 +180,38 @@ profiles:
       budgets:
         - 2
         - 4
+    expert:
+      d_model: 64
+    base:
+      train:
+        steps: 200
+        batch_size: 16
+        warmup_steps: 10
+        val_every: 100
+        val_max_windows: 0
+        val_samples: 4
+        checkpoint_every: 50
+        threads: 1
+    sft:
+      train:
+        steps: 100
+        batch_size: 16
+        warmup_steps: 10
+        val_every: 25
+        val_max_windows: 0
+        val_samples: 4
+        checkpoint_every: 50
+        threads: 1
+    fvs:
+      eta_max_windows: 0
+      train:
+        steps: 30
+        batch_size: 16
+        warmup_steps: 3
+        val_every: 15
+        val_max_windows: 0
+        val_samples: 4
+        threads: 1
   default: {}
   paper:                 # the paper's scenario counts (needs a large machine)
     synth:

@@ -60,7 +60,7 @@ def test_a_second_repro_skips_every_stage(smoke_repo):
     assert time.perf_counter() - start < 15
     assert "Running stage" not in out
     assert all(f"Stage '{s}' didn't change, skipping" in out for s in ("synth", "ingest", "split"))
-    assert "up to date" in sh(["dvc", "status"], smoke_repo).stdout
+    assert "up to date" in sh(["dvc", "status", "--with-deps", "split"], smoke_repo).stdout
 
 
 def test_the_same_params_give_the_same_logs(smoke_repo):

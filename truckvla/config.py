@@ -162,13 +162,14 @@ class TrainConfig:
     tau_schedule: Literal["beta", "uniform"]  # training flow time: 0.999 (1 - u), u ~ Beta(1.5, 1) or U(0, 1)
     val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
     val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
+    val_samples: int  # seeded noise draws per validation window (ADE averaged over them)
     checkpoint_every: int  # write the resumable last checkpoint every n steps (and at the end)
     seed: int  # step s's batch, noise and flow times come from (seed, s): resumable, reproducible
     val_seed: int  # seed of the fixed validation noise (the same for every model: matched noise)
     threads: int  # torch CPU threads; 0 = one per core
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "lr", "val_every", "checkpoint_every"):
+        for name in ("steps", "batch_size", "lr", "val_every", "val_samples", "checkpoint_every"):
             _positive(name, getattr(self, name))
         for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
             _non_negative(name, getattr(self, name))
@@ -194,14 +195,132 @@ class SFTConfig:
 
 
 @dataclass(frozen=True)
+class EmbedConfig:
+    """Stage `embed`: the frozen backbone (truckvla.backbones) and its context cache (truckvla.cache)."""
+
+    backbone: str  # frozen encoder, a name of truckvla.backbones.BACKBONES (default efficientnet_lite0)
+    grid: int  # image tokens per image = grid x grid (average-pooled cells of the last feature map)
+    dim: int  # token width d after the fixed, seeded orthogonal channel reduction (multiple of 32)
+    seed: int  # seeds that reduction; with grid, dim and the weights it makes the backbone id
+    input_height: int  # images are resized to input_height x input_width before the backbone
+    input_width: int
+    batch_windows: int  # windows per worker task (16 images each; one backbone forward per window)
+    shard_windows: int  # windows per safetensors shard of the cache
+    workers: int  # processes, each with one torch thread; 0 = one per CPU core
+
+    def __post_init__(self):
+        for name in ("grid", "dim", "input_height", "input_width", "batch_windows", "shard_windows"):
+            _positive(name, getattr(self, name))
+        _non_negative("workers", self.workers)
+        if self.grid > 4:
+            raise ValueError(f"grid: must be in 1..4 (16 x grid^2 image tokens), got {self.grid}")
+        if self.dim % 32 or self.dim < 64:
+            raise ValueError(f"dim: must be a multiple of 32 and >= 64, got {self.dim}")
+
+
+@dataclass(frozen=True)
+class SteerMLPConfig:
+    """FVS / final-action residual MLP size (the residual's hidden width is solved to FVS's count)."""
+
+    width: int  # per-waypoint token width
+    layers: int  # hidden layers
+
+    def __post_init__(self):
+        _positive("width", self.width)
+        _positive("layers", self.layers)
+
+
+@dataclass(frozen=True)
+class SteerTransformerConfig:
+    """FVS / final-action residual Transformer size (the residual's ffn width is solved to FVS's count)."""
+
+    width: int  # per-waypoint token width
+    layers: int  # self-attention blocks over the 64 waypoint tokens
+    heads: int  # attention heads; must divide width
+    ffn_width: int  # feed-forward width of each block
+
+    def __post_init__(self):
+        for name in ("width", "layers", "heads", "ffn_width"):
+            _positive(name, getattr(self, name))
+        if self.width % self.heads:
+            raise ValueError(f"heads: must divide width={self.width}, got {self.heads}")
+
+
+@dataclass(frozen=True)
+class SteerTrainConfig:
+    """The update budget and optimizer shared by all four Stage II models (truckvla.steer_training)."""
+
+    steps: int  # optimizer steps of every model
+    batch_size: int  # windows per step (each: one frozen and one steered rollout from the same noise)
+    lr: float  # peak AdamW learning rate
+    weight_decay: float  # AdamW decoupled weight decay (matrices only)
+    warmup_steps: int  # linear warm-up, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float
+    grad_clip: float  # max global gradient norm; 0 disables clipping
+    val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
+    val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
+    val_samples: int  # seeded noise draws per validation window (ADE averaged over them)
+    seed: int  # step s's batch and noise come from (seed, s); the same for all four models
+    val_seed: int  # seed of the fixed validation noise (matched across SFT, FVS and the residuals)
+    threads: int  # torch CPU threads; 0 = one per core
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "lr", "val_every", "val_samples"):
+            _positive(name, getattr(self, name))
+        for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
+            _non_negative(name, getattr(self, name))
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
+        if self.warmup_steps >= self.steps:
+            raise ValueError(f"warmup_steps: must be < steps={self.steps}, got {self.warmup_steps}")
+
+
+@dataclass(frozen=True)
+class FVSConfig:
+    """Stage `fvs`: Flow Velocity Steering and the final-action residual on the frozen Targeted SFT expert.
+
+    L = lambda_b L_bridge + lambda_t L_traj + lambda_nr L_nr + regularization * mean |correction|^2, with
+    the bridge target eta beta ((x* - x_k) / max(R_k, R_min) - v_k) (truckvla.steering)."""
+
+    alpha: float  # steering strength: x_{k+1} = x_k + dtau (v_k + alpha dv_k); 0 = the frozen SFT sampler
+    lambda_b: float  # weight of the bridge loss
+    lambda_t: float  # weight of the trajectory imitation loss E_theta
+    lambda_nr: float  # weight of the no-regression hinge [E_theta - E_SFT]_+
+    beta: float  # scale of the bridge target
+    R_min: float  # floor of the remaining flow time R_k in the bridge target
+    regularization: float  # weight of the correction magnitude (mean dv^2; FAR: mean delta^2)
+    traj_action_weight: float  # E: weight of the mean squared normalized action error
+    traj_position_weight: float  # E: weight of the decoded trajectory's mean position error (m)
+    eta_quantile: float  # eta = clip(frozen ADE / this quantile of it over the training set, 0, 1)
+    eta_max_windows: int  # training windows the quantile is computed on (evenly spread); 0 = all
+    far_bound: float  # the final-action residual's bound: |delta| <= far_bound (normalized units)
+    n_fourier: int  # Fourier frequencies of tau in FVS's input
+    gradient: Literal["exact", "detached"]  # through the frozen expert's Jacobian, or detached states
+    mlp: SteerMLPConfig
+    transformer: SteerTransformerConfig
+    train: SteerTrainConfig
+
+    def __post_init__(self):
+        for name in ("alpha", "lambda_b", "lambda_t", "lambda_nr", "beta", "regularization",
+                     "traj_action_weight", "traj_position_weight", "eta_max_windows"):
+            _non_negative(name, getattr(self, name))
+        for name in ("R_min", "far_bound", "n_fourier"):
+            _positive(name, getattr(self, name))
+        if not 0 < self.eta_quantile <= 1:
+            raise ValueError(f"eta_quantile: must be in (0, 1], got {self.eta_quantile}")
+
+
+@dataclass(frozen=True)
 class Params:
     profile: Literal["smoke", "default", "paper"]  # the active profile
     synth: SynthConfig
     ingest: IngestConfig
     split: SplitConfig
+    embed: EmbedConfig
     expert: ExpertConfig
     base: BaseConfig
     sft: SFTConfig
+    fvs: FVSConfig
 
 
 def load_params(path: str | Path = "params.yaml", profile: str | None = None) -> Params:

@@ -31,12 +31,17 @@ Architecture (like Alpamayo's action expert, scaled to a CPU)
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from dataclasses import asdict
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from truckvla.actions import N_FUTURE
@@ -44,7 +49,8 @@ from truckvla.config import ExpertConfig
 
 ACTION_DIM = 2
 
-__all__ = ["ACTION_DIM", "ActionExpert", "ContextMemory", "ExpertOutput", "fourier_features"]
+__all__ = ["ACTION_DIM", "ActionExpert", "CheckpointError", "ContextMemory", "ExpertOutput", "fourier_features",
+           "load_expert", "read_checkpoint", "save_expert", "check_state_fits", "state_fingerprint"]
 
 
 class ContextMemory(NamedTuple):
@@ -183,3 +189,107 @@ class ActionExpert(nn.Module):
             hid = block(hid, kv)
         hid = self.norm_out(hid)
         return ExpertOutput(self.out_proj(hid), hid if return_hidden else None)
+
+
+# ---------------------------------------------------------------------------------------------
+# checkpoints: safetensors weights + a JSON config, never pickles
+# ---------------------------------------------------------------------------------------------
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, or does not fit the expert; the message says which and why."""
+
+
+def state_fingerprint(state: dict[str, Tensor]) -> str:
+    """md5 of a state dict's names, shapes and bytes (identifies an initialization)."""
+    h = hashlib.md5()
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous()
+        h.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def save_expert(directory: str | Path, expert: ActionExpert, meta: dict | None = None,
+                state: dict[str, Tensor] | None = None) -> Path:
+    """Write ``model.safetensors`` (the given state, default the expert's) and ``config.json``
+    ({"spec": expert.spec(), **meta}) into `directory`. Returns the weights path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    state = expert.state_dict() if state is None else state
+    spec = expert.spec()
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+    tmp = directory / (WEIGHTS_FILE + ".tmp")
+    save_file(tensors, str(tmp), metadata={"spec": json.dumps(spec, sort_keys=True)})
+    tmp.replace(directory / WEIGHTS_FILE)
+    config = {"spec": spec, **(meta or {})}
+    tmp = directory / (CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(config, indent=2) + "\n")
+    tmp.replace(directory / CONFIG_FILE)
+    return directory / WEIGHTS_FILE
+
+
+def read_checkpoint(directory: str | Path, stage_hint: str | None = None) -> tuple[dict[str, Tensor], dict]:
+    """(state dict, config) of a saved expert; CheckpointError naming what to run if it is absent."""
+    directory = Path(directory)
+    weights, config = directory / WEIGHTS_FILE, directory / CONFIG_FILE
+    if not weights.is_file() or not config.is_file():
+        missing = weights if not weights.is_file() else config
+        hint = f": run {stage_hint} first" if stage_hint else ""
+        raise CheckpointError(f"{missing} not found{hint}")
+    try:
+        meta = json.loads(config.read_text())
+        state = load_file(str(weights))
+    except (OSError, ValueError, SafetensorError) as e:
+        raise CheckpointError(f"{directory}: unreadable checkpoint ({e})") from None
+    if "spec" not in meta:
+        raise CheckpointError(f"{config}: no 'spec' entry; not an expert checkpoint")
+    return state, meta
+
+
+def check_state_fits(expert: ActionExpert, state: dict[str, Tensor], spec: dict | None, source: str) -> None:
+    """Raise CheckpointError unless `state` (saved with `spec`) has exactly the expert's parameters and
+    shapes. The message names the first mismatching tensor with both shapes and both configs."""
+    own = expert.state_dict()
+    mine = expert.spec()
+    config_note = "" if spec is None or spec == mine else (
+        f" (checkpoint config {json.dumps(spec, sort_keys=True)}; expert config {json.dumps(mine, sort_keys=True)})")
+    for name, tensor in own.items():
+        if name not in state:
+            raise CheckpointError(f"{source}: parameter {name} (shape {list(tensor.shape)} in the expert) is "
+                                  f"missing from the checkpoint{config_note}")
+        if tuple(state[name].shape) != tuple(tensor.shape):
+            raise CheckpointError(
+                f"{source}: parameter {name} has shape {list(state[name].shape)} in the checkpoint but "
+                f"{list(tensor.shape)} in the expert{config_note}")
+    extra = sorted(set(state) - set(own))
+    if extra:
+        raise CheckpointError(f"{source}: unexpected parameter {extra[0]} (shape {list(state[extra[0]].shape)}) "
+                              f"in the checkpoint; the expert has no such tensor{config_note}")
+    if spec is not None and spec != mine:
+        raise CheckpointError(f"{source}: the checkpoint's config does not match the expert's{config_note}")
+
+
+def load_expert(directory: str | Path, *, expected: ActionExpert | None = None,
+                stage_hint: str | None = None) -> tuple[ActionExpert, dict]:
+    """Rebuild a saved expert (from its config.json) and load its weights; returns (expert, config).
+
+    With `expected`, the checkpoint must fit that expert's config and shapes (CheckpointError naming
+    both shapes otherwise) and its weights are loaded into `expected` itself.
+    """
+    state, meta = read_checkpoint(directory, stage_hint)
+    spec = meta["spec"]
+    if expected is None:
+        try:
+            cfg = ExpertConfig(**spec["expert"])
+            expert = ActionExpert(cfg, int(spec["context_dim"]), int(spec.get("horizon", N_FUTURE)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{directory}/{CONFIG_FILE}: bad spec {spec!r} ({e})") from None
+    else:
+        expert = expected
+    check_state_fits(expert, state, spec, str(Path(directory) / WEIGHTS_FILE))
+    expert.load_state_dict(state)
+    return expert, meta

@@ -1,0 +1,312 @@
+"""DVC stage `embed`: every window's frozen-backbone context, computed once -> data/cache/.
+
+Reads data/windows/windows.parquet and data/windows/images/<corpus>.parquet and writes
+  data/cache/<backbone-id>/   fp16 safetensors shards + index.parquet + backbone.json (truckvla.cache)
+  data/cache/<backbone-id>/embed_report.json   windows embedded, reused, skipped with the reason
+  data/cache/active.json      the backbone this run wrote (truckvla.cache.active_cache_dir)
+Incremental: a window whose inputs (history + image bytes) are already cached under this backbone id
+is not recomputed; a changed backbone config is a new id, hence a new directory. A window with an image
+missing from the image store or not decodable is skipped with its reason (never zero-filled); the
+stage fails only when no current window has a context.
+
+Work is spread over `embed.workers` processes of one torch thread each (measured faster on 2 cores than
+one process with 2 threads, see bench/embed.py), so the cache bits do not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import multiprocessing
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from tqdm import tqdm
+
+from stages.common import StageError, params, run, workers, write_json
+from truckvla.backbones import (
+    N_IMAGES,
+    FrozenBackbone,
+    ImageError,
+    build_backbone,
+    decode_image,
+    forward_calls,
+)
+from truckvla.cache import REPORT_FILE, CacheWriter, set_active
+from truckvla.config import EmbedConfig
+
+WINDOWS = Path("data/windows")
+OUT = Path("data/cache")
+COLUMNS = ["window_id", "corpus", "history", "image_ids"]
+
+
+def image_store(windows_dir: Path, corpus: str) -> Path:
+    return Path(windows_dir) / "images" / f"{corpus}.parquet"
+
+
+def read_image_store(path: Path) -> dict[str, bytes]:
+    """image_id -> JPEG bytes of one corpus; raises StageError naming the file when it is unreadable."""
+    try:
+        t = pq.read_table(path, columns=["image_id", "jpeg"])
+    except Exception as e:  # a truncated or foreign file: every window of the corpus is skipped
+        raise StageError(f"{path}: unreadable image store ({type(e).__name__}: {e})") from None
+    return dict(zip(t.column("image_id").to_pylist(), t.column("jpeg").to_pylist(), strict=True))
+
+
+def content_hash(history: np.ndarray, image_ids: Sequence[str], images: Sequence[bytes]) -> str:
+    """What a cached context depends on besides the backbone: the history and every image's bytes."""
+    h = hashlib.sha256(np.ascontiguousarray(history, dtype=np.float32).tobytes())
+    for image_id, data in zip(image_ids, images, strict=True):
+        h.update(image_id.encode() + b"\0" + hashlib.sha256(data).digest())
+    return h.hexdigest()[:32]
+
+
+class WindowSource:
+    """data/windows as model input: ``load(window_ids)`` -> (uint8 images [B, 16, H, W, 3], history
+    [B, 16, 3]).
+
+    The loader of truckvla.cache.OnlineContext for online backbones. Image stores are read on first use.
+    """
+
+    def __init__(self, windows_dir: str | Path = WINDOWS, input_size: tuple[int, int] = (96, 128)):
+        self.windows_dir = Path(windows_dir)
+        table = read_windows(self.windows_dir)
+        self.rows = {r["window_id"]: r for r in table.to_pylist()}
+        self.input_size = input_size
+        self._stores: dict[str, dict[str, bytes]] = {}
+
+    def load(self, window_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        images, history = [], []
+        for w in window_ids:
+            row = self.rows[w]
+            corpus = row["corpus"]
+            if corpus not in self._stores:
+                self._stores[corpus] = read_image_store(image_store(self.windows_dir, corpus))
+            store = self._stores[corpus]
+            images.append(np.stack([decode_image(store[i], self.input_size) for i in row["image_ids"]]))
+            history.append(np.asarray(row["history"], np.float32).reshape(-1, 3))
+        return np.stack(images), np.stack(history)
+
+
+def read_windows(windows_dir: Path):
+    path = Path(windows_dir) / "windows.parquet"
+    if not path.is_file():
+        raise StageError(f"{path} not found: run the ingest stage first (dvc repro ingest)")
+    return pq.read_table(path, columns=COLUMNS)
+
+
+# --- the per-process encoder ----------------------------------------------------------------------
+
+_backbone: FrozenBackbone | None = None
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
+
+
+def tune_malloc() -> None:
+    """Keep freed activation buffers in the heap (glibc): each forward otherwise mmaps and unmaps
+    ~20 MB, and the page faults cost ~25 % of the encode time (bench/embed.py measures it)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's maximum
+        libc.mallopt(M_TRIM_THRESHOLD, 256 << 20)
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
+def _init_worker(cfg: EmbedConfig) -> None:
+    global _backbone
+    torch.set_num_threads(1)
+    tune_malloc()
+    _backbone = build_backbone(cfg)
+
+
+def encode_task(task: list[tuple[str, list[bytes], np.ndarray]]):
+    """Decode and encode a task of windows.
+
+    Returns ([(window_id, fp16 tokens or None, skip reason or None)], encode calls, images encoded).
+    """
+    assert _backbone is not None, "worker not initialised"
+    calls_before = forward_calls()
+    done, images, history = [], [], []
+    for window_id, jpegs, hist in task:
+        try:
+            decoded = []
+            for k, data in enumerate(jpegs):
+                try:
+                    decoded.append(decode_image(data, _backbone.input_size))
+                except ImageError as e:
+                    raise ImageError(f"image {k} of {len(jpegs)}: {e}") from None
+        except ImageError as e:
+            done.append((window_id, None, f"undecodable {e}"))
+            continue
+        done.append((window_id, len(images), None))
+        images.append(np.stack(decoded))
+        history.append(hist)
+    z = _backbone.encode(np.stack(images), np.stack(history)).to(torch.float16).numpy() if images else None
+    out = [(w, None if slot is None else z[slot], reason) for w, slot, reason in done]
+    return out, forward_calls() - calls_before, len(images) * N_IMAGES
+
+
+# --- the stage ------------------------------------------------------------------------------------
+
+
+def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
+          backbone: FrozenBackbone | None = None) -> dict:
+    """Embed every window of ``windows_dir`` not yet cached under ``root``; returns the report.
+
+    ``backbone``: an already built instance of what ``cfg`` describes (tests and benchmarks reuse one);
+    worker processes always build their own from ``cfg``.
+    """
+    global _backbone
+    start = time.perf_counter()
+    table = read_windows(windows_dir)
+    try:
+        built = build_backbone(cfg)  # cheap: the network loads on first use
+    except ValueError as e:
+        raise StageError(str(e)) from None
+    if backbone is None:
+        backbone = built
+    elif backbone.backbone_id != built.backbone_id:
+        raise ValueError(f"the given backbone {backbone.backbone_id} is not the configured "
+                         f"{built.backbone_id}")
+    described = backbone.describe()
+    if backbone.online:  # nothing to cache: training/eval run it through truckvla.cache.OnlineContext
+        set_active(root, described)
+        print(f"embed: {backbone.backbone_id} is an online backbone; no cache written")
+        return {"backbone_id": backbone.backbone_id, "online": True}
+    directory = Path(root) / backbone.backbone_id
+    writer = CacheWriter(directory, described, cfg.shard_windows)
+
+    ids = table.column("window_id").to_pylist()
+    corpora = table.column("corpus").to_pylist()
+    histories = table.column("history").to_pylist()
+    image_ids = table.column("image_ids").to_pylist()
+    skipped: list[dict] = []
+    reused = 0
+    todo: list[tuple[str, list[bytes], np.ndarray]] = []
+    contents: dict[str, str] = {}
+    for corpus in sorted(set(corpora)):
+        path = image_store(windows_dir, corpus)
+        try:
+            store = read_image_store(path) if path.is_file() else None
+        except StageError as e:
+            store, store_error = None, str(e)
+        else:
+            store_error = f"image store {path} not found"
+        for i in (i for i, c in enumerate(corpora) if c == corpus):
+            w = ids[i]
+            if store is None:
+                skipped.append({"window_id": w, "reason": store_error})
+                writer.drop(w)
+                continue
+            missing = [(k, image_id) for k, image_id in enumerate(image_ids[i]) if image_id not in store]
+            if missing:
+                k, image_id = missing[0]
+                reason = f"image {image_id} (image {k} of {len(image_ids[i])}) missing from {path}"
+                skipped.append({"window_id": w, "reason": reason})
+                writer.drop(w)
+                continue
+            history = np.asarray(histories[i], np.float32).reshape(-1, 3)
+            if history.shape[0] != 16 or not np.isfinite(history).all() or len(image_ids[i]) != N_IMAGES:
+                reason = (f"expected 16 finite history poses and {N_IMAGES} images, "
+                          f"got {history.shape[0]} / {len(image_ids[i])}")
+                skipped.append({"window_id": w, "reason": reason})
+                writer.drop(w)
+                continue
+            jpegs = [store[image_id] for image_id in image_ids[i]]
+            contents[w] = content_hash(history, image_ids[i], jpegs)
+            if w in writer.index and writer.index[w][2] == contents[w]:
+                reused += 1
+            else:
+                todo.append((w, jpegs, history))
+        del store
+
+    tasks = [todo[i : i + cfg.batch_windows] for i in range(0, len(todo), cfg.batch_windows)]
+    n_workers = min(workers(cfg.workers), max(1, len(tasks)))
+    embedded, calls, images, encode_seconds = 0, 0, 0, 0.0
+    progress = tqdm(total=len(todo), desc=f"embed {backbone.backbone_id}", unit="window", disable=not todo)
+    t_encode = time.perf_counter()
+
+    def collect(results):
+        nonlocal embedded, calls, images
+        for out, n_calls, n_images in results:
+            calls += n_calls
+            images += n_images
+            for w, z, reason in out:
+                if z is None:
+                    skipped.append({"window_id": w, "reason": reason})
+                    writer.drop(w)
+                else:
+                    writer.add(w, contents[w], torch.from_numpy(z))
+                    embedded += 1
+            progress.update(len(out))
+
+    if tasks and n_workers == 1:
+        threads = torch.get_num_threads()
+        _backbone = backbone
+        torch.set_num_threads(1)  # the cache bits must not depend on the worker count
+        tune_malloc()
+        try:
+            collect(encode_task(t) for t in tasks)
+        finally:
+            torch.set_num_threads(threads)
+    elif tasks:
+        # spawn, not fork: the parent may hold an initialised OpenMP pool; an executor (unlike Pool)
+        # fails fast with BrokenProcessPool instead of hanging when a worker dies.
+        context = multiprocessing.get_context("spawn")
+        pool = ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker, initargs=(cfg,))
+        with pool:
+            try:
+                collect(pool.map(encode_task, tasks))
+            except BrokenProcessPool as e:
+                raise StageError(f"an embed worker process died ({e}); re-run with embed.workers: 1 "
+                                 "to see its error") from None
+    encode_seconds = time.perf_counter() - t_encode
+    progress.close()
+    writer.close()
+
+    current = sum(1 for w in ids if w in writer.index and writer.index[w][2] == contents.get(w))
+    report = {
+        "backbone_id": backbone.backbone_id,
+        "backbone": backbone.name,
+        "config": backbone.config(),
+        "n_tokens": backbone.n_tokens,
+        "dim": backbone.dim,
+        "windows": len(ids),
+        "embedded": embedded,
+        "reused": reused,
+        "skipped": len(skipped),
+        "cached": current,
+        "index_windows": len(writer.index),
+        "backbone_calls": calls,
+        "images_encoded": images,
+        "workers": n_workers if tasks else 0,
+        "shards_written": writer.shards_written,
+        "seconds": round(time.perf_counter() - start, 2),
+        "images_per_s": round(images / encode_seconds, 1) if images else None,
+        "windows_per_s": round(embedded / encode_seconds, 2) if embedded else None,
+        "skips": skipped,
+    }
+    write_json(directory / REPORT_FILE, report)
+    if current == 0:
+        raise StageError(f"nothing could be embedded: {len(ids)} windows, {len(skipped)} skipped "
+                         f"(reasons in {directory / REPORT_FILE})")
+    set_active(root, described)
+    print(f"embed: {len(ids)} windows -> {backbone.backbone_id}: {embedded} embedded, {reused} cached, "
+          f"{len(skipped)} skipped, in {report['seconds']:.1f} s"
+          + (f" ({report['images_per_s']} images/s)" if images else "")
+          + (f"; reasons in {directory / REPORT_FILE}" if skipped else ""))
+    return report
+
+
+def main() -> None:
+    embed(params().embed)
+
+
+if __name__ == "__main__":
+    run(main)

@@ -1,0 +1,200 @@
+"""Training one expert as part of a stage (base, sft, and the sweep's members): inputs, the data of a
+split, the MLflow run, and the model directory.
+
+Inputs (each missing one names the stage that makes it):
+  data/windows/windows.parquet   (ingest)  poses of every window -> v0, targets T(Y*, v0), metrics
+  data/splits/manifest.json      (split)   scenario-disjoint train/val per corpus
+  data/cache/<backbone-id>/      (embed)   the frozen backbone's context tokens per window
+A model directory data/models/<name>/ holds model.safetensors + config.json (truckvla.expert) and
+metrics.json (validation before/after, loss curve, timings, the MLflow run id). Resumable
+checkpoints live in data/models/.work/<name>/ while a run trains and are removed when it finishes,
+so an interrupted `dvc repro` resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from stages.common import StageError, write_json
+from stages.tracking import Tracker, data_hashes, git_commit
+from truckvla.config import ExpertConfig, Params, TrainConfig
+from truckvla.datasets import WindowSet, load_windows
+from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fingerprint
+from truckvla.training import VAL_METRIC, ContextSource, NonFiniteLossError, train_expert, validate
+
+WINDOWS = Path("data/windows/windows.parquet")
+MANIFEST = Path("data/splits/manifest.json")
+CACHE_ROOT = Path("data/cache")
+MODELS = Path("data/models")
+WORK = MODELS / ".work"
+METRICS_FILE = "metrics.json"
+
+
+@dataclass
+class Inputs:
+    manifest: dict
+    windows: WindowSet  # every window of the table that has a cached context
+    cache: ContextSource
+    cache_dir: Path
+    data_tags: dict[str, str]  # data.hash and per-input md5s (MLflow tags, resume fingerprint)
+    dropped: int  # windows of the table without a cached context
+
+
+def open_cache(root: Path = CACHE_ROOT) -> tuple[ContextSource, Path]:
+    """The active backbone's context cache; StageError naming `dvc repro embed` when absent."""
+    try:
+        from truckvla.cache import ContextCache, active_cache_dir
+    except ImportError as e:  # pragma: no cover - the embed issue ships it
+        raise StageError(f"the context cache code is missing ({e}); run the embed stage first (dvc repro embed)") \
+            from None
+    try:
+        directory = Path(active_cache_dir(str(root)))
+        return ContextCache(directory), directory
+    except FileNotFoundError as e:
+        raise StageError(f"context cache not found ({e}): run the embed stage first (dvc repro embed)") from None
+
+
+def load_inputs(cache: tuple[ContextSource, Path] | None = None) -> Inputs:
+    """Check and read the three inputs (the cache may be given, e.g. by tests)."""
+    if not WINDOWS.is_file():
+        raise StageError(f"{WINDOWS} not found: run the ingest stage first (dvc repro ingest)")
+    if not MANIFEST.is_file():
+        raise StageError(f"{MANIFEST} not found: run the split stage first (dvc repro split)")
+    source, cache_dir = cache if cache is not None else open_cache()
+    manifest = json.loads(MANIFEST.read_text())
+    table = load_windows(WINDOWS)
+    cached = [i for i, w in enumerate(table.window_ids) if w in source]
+    # The cache index names every window with the hash of its inputs, so it and backbone.json pin the cache.
+    tags = data_hashes({"windows": WINDOWS, "splits": MANIFEST, "cache_index": cache_dir / "index.parquet",
+                        "backbone": cache_dir / "backbone.json"})
+    return Inputs(manifest, table.subset(cached), source, cache_dir, tags, len(table) - len(cached))
+
+
+def split_windows(inputs: Inputs, corpus: str, side: str, scenario_ids: list[str] | None = None) -> WindowSet:
+    """The cached windows of manifest corpora[corpus][side] (or of the given scenarios)."""
+    if scenario_ids is None:
+        try:
+            scenario_ids = inputs.manifest["corpora"][corpus][side]
+        except KeyError:
+            raise StageError(f"{MANIFEST} has no split {corpus}.{side}: re-run the split stage (dvc repro split)") \
+                from None
+    windows = inputs.windows.of_scenarios(scenario_ids)
+    if len(windows) == 0:
+        raise StageError(f"no cached windows for {corpus}.{side} ({len(scenario_ids)} scenarios): check the "
+                         "ingest report and re-run the embed stage (dvc repro embed)")
+    return windows
+
+
+def new_expert(cfg: ExpertConfig, context_dim: int, seed: int) -> ActionExpert:
+    """A freshly initialized expert; the initialization is a function of `seed` only."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return ActionExpert(cfg, context_dim)
+
+
+def init_from(model_dir: Path, cfg: ExpertConfig, context_dim: int, stage_hint: str) -> tuple[ActionExpert, str]:
+    """An expert initialized from a saved model; StageError naming the stage or both shapes."""
+    expert = ActionExpert(cfg, context_dim)
+    try:
+        load_expert(model_dir, expected=expert, stage_hint=stage_hint)
+    except CheckpointError as e:
+        raise StageError(str(e)) from None
+    return expert, f"{model_dir.name}:{state_fingerprint(expert.state_dict())}"
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def train_model(
+    name: str,
+    *,
+    stage: str,
+    params: Params,
+    train_cfg: TrainConfig,
+    expert: ActionExpert,
+    init: str,
+    train: WindowSet,
+    val: WindowSet,
+    inputs: Inputs,
+    tracker: Tracker | None,
+    extra_val: dict[str, WindowSet] | None = None,
+    parent_run_id: str | None = None,
+    out_dir: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Train one model, track it as one MLflow run and write data/models/<name>/; returns its summary
+    (also written as metrics.json). `extra_val` sets are evaluated with the selected weights (same
+    seeded noise), e.g. Base on truck windows."""
+    out_dir = out_dir or MODELS / name
+    work_dir = WORK / name
+    shutil.rmtree(out_dir, ignore_errors=True)
+    run_params = {"model": name, "stage": stage, "init": init.split(":")[0], "profile": params.profile,
+                  "expert": asdict(params.expert), "train": asdict(train_cfg), "n_train_windows": len(train),
+                  "n_val_windows": len(val), "n_train_scenarios": len(set(train.scenario_ids)),
+                  "n_params": expert.n_params(), "context_tokens": inputs.cache.n_tokens,
+                  "context_dim": inputs.cache.dim, "backbone": inputs.cache_dir.name}
+    tags = {"stage": stage, "model": name, **git_commit(), **inputs.data_tags}
+    run = tracker.start_run(name, params=run_params, tags=tags, parent_run_id=parent_run_id) if tracker else None
+    val = val.spread(train_cfg.val_max_windows)
+    start = time.perf_counter()
+    try:
+        result = train_expert(expert, train, val, inputs.cache, train_cfg, out_dir, work_dir=work_dir, init=init,
+                              fingerprint_extra=inputs.data_tags, meta={"model": name, "backbone": inputs.cache_dir.name},
+                              log=run, progress=progress, desc=name)
+        extra = {}
+        for key, windows in (extra_val or {}).items():
+            extra[key] = validate(expert, windows.spread(train_cfg.val_max_windows), inputs.cache,
+                                  train_cfg.val_seed, train_cfg.val_samples)
+            if run:
+                run.log_metrics({f"{key}/{k}": v for k, v in extra[key].items()}, result.best_step)
+    except NonFiniteLossError as e:
+        if run:
+            run.set_tags({"error": str(e)[:5000]})
+            run.end("FAILED")
+        raise StageError(f"{name}: {e}") from None
+    except BaseException:
+        if run:
+            run.end("FAILED")
+        raise
+    wall = time.perf_counter() - start
+    summary = {
+        "model": name,
+        "init": init,
+        "steps": train_cfg.steps,
+        "batch_size": train_cfg.batch_size,
+        "n_params": expert.n_params(),
+        "n_train_windows": len(train),
+        "n_val_windows": len(val),
+        "best_step": result.best_step,
+        "val": result.best_val,
+        "init_val": result.history[0],
+        "final_val": result.final_val,
+        **{key: value for key, value in extra.items()},
+        "history": result.history,
+        "losses": result.losses,
+        "wall_s": round(wall, 2),
+        "train_s": round(result.train_s, 2),
+        "steps_per_s": round(result.steps_per_s(train_cfg.steps - (result.resumed_from or 0)), 2),
+        "resumed_from": result.resumed_from,
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "mlflow_run_id": run.run_id if run else None,
+    }
+    write_json(out_dir / METRICS_FILE, summary)
+    if run:
+        run.log_metrics({"best_step": result.best_step, "wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"]},
+                        train_cfg.steps)
+        run.log_artifacts(out_dir, "model")
+        run.end("FINISHED")
+    shutil.rmtree(work_dir, ignore_errors=True)
+    print(f"{name}: val {VAL_METRIC} {result.history[0][VAL_METRIC]:.3f} m at init -> "
+          f"{result.best_val[VAL_METRIC]:.3f} m (best step {result.best_step}/{train_cfg.steps}); "
+          f"{wall:.1f} s, {summary['steps_per_s']} steps/s")
+    return summary

@@ -1,0 +1,147 @@
+"""Stage fvs on the smoke profile: the four Stage II models on the frozen sft-targeted expert.
+
+The workspace is the session's smoke workspace (tests/conftest.py: the real synth -> ... -> sft
+stages); the fvs stage runs in-process on a copy of its inputs, tracked in the session's MLflow store.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mlflow.tracking import MlflowClient
+
+import stages.fvs
+import stages.runs
+from stages.common import StageError
+from truckvla.config import ParamsError, load_params
+from truckvla.expert import load_expert
+from truckvla.steer_training import validate_steering
+from truckvla.steering import PARITY_TOLERANCE, load_steering
+from truckvla.training import TensorContexts
+
+REPO = Path(__file__).resolve().parents[1]
+EXPERIMENT = "test-fvs-stage"
+FVS, FAR = ("fvs-mlp", "fvs-transformer"), ("far-mlp", "far-transformer")
+INPUTS = ("data/windows", "data/splits", "data/cache", "data/models/sft-targeted", "params.yaml")
+
+
+def _copy_inputs(src, dst, parts=INPUTS):
+    for part in parts:
+        (shutil.copytree if (src / part).is_dir() else shutil.copy)(src / part, dst / part)
+
+
+@pytest.fixture(scope="module")
+def fvs_workspace(smoke_sft_workspace, tmp_path_factory, mlflow_store):
+    root = tmp_path_factory.mktemp("fvs")
+    (root / "data/models").mkdir(parents=True)
+    _copy_inputs(smoke_sft_workspace, root)
+    out = io.StringIO()
+    start = time.perf_counter()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
+        mp.chdir(root)
+        mp.setenv("MLFLOW_TRACKING_URI", mlflow_store)
+        mp.setenv("MLFLOW_EXPERIMENT_NAME", EXPERIMENT)
+        stages.fvs.main()
+    print(out.getvalue(), f"fvs stage on the smoke profile: {time.perf_counter() - start:.1f} s")
+    metrics = {n: json.loads((root / "data/models" / n / "metrics.json").read_text()) for n in FVS + FAR}
+    return root, metrics, out.getvalue()
+
+
+def test_fvs_objective_decreases_and_its_val_ade_is_not_worse_than_the_frozen_sft(fvs_workspace):
+    _, metrics, _ = fvs_workspace
+    for name in FVS:
+        m = metrics[name]
+        sft = m["sft_val"]["ade@6.4s"]
+        probe = [h["probe/loss"] for h in m["history"]]  # the objective on a fixed batch and noise
+        assert probe[-1] < probe[0], name
+        losses = m["losses"]
+        third = max(len(losses) // 3, 1)
+        assert np.mean(losses[-third:]) < np.mean(losses[:third]), name
+        # the trained weights themselves, not only the step-0 fallback of the selection
+        assert m["final_val"]["ade@6.4s"] <= sft and m["val"]["ade@6.4s"] <= sft, name
+        assert m["best_step"] > 0, name
+        assert m["history"][0]["ade@6.4s"] == sft  # step 0 is the untouched frozen SFT rollout
+    for name in FAR:
+        assert metrics[name]["val"]["ade@6.4s"] <= metrics[name]["sft_val"]["ade@6.4s"], name
+
+
+def test_all_four_share_data_optimizer_budget_and_parameter_count_per_architecture(fvs_workspace):
+    root, metrics, out = fvs_workspace
+    smoke = load_params(root / "params.yaml")
+    assert smoke.profile == "smoke"
+    budget = {(m["steps"], m["batch_size"], m["n_train_windows"], m["n_val_windows"], m["eta_reference"])
+              for m in metrics.values()}
+    assert len(budget) == 1 and next(iter(budget))[0] == smoke.fvs.train.steps
+    assert {len(m["losses"]) for m in metrics.values()} == {smoke.fvs.train.steps}
+    for arch in ("mlp", "transformer"):
+        a, b = metrics[f"fvs-{arch}"]["n_params"], metrics[f"far-{arch}"]["n_params"]
+        assert abs(a - b) <= PARITY_TOLERANCE * a
+        assert f"fvs-{arch} {a} vs far-{arch} {b} trainable parameters" in out
+
+
+def test_each_model_is_a_safetensors_checkpoint_that_reproduces_its_validation(fvs_workspace):
+    root, metrics, _ = fvs_workspace
+    p = load_params(root / "params.yaml")
+    expert, _ = load_expert(root / "data/models/sft-targeted")
+    for name in FVS + FAR:
+        directory = root / "data/models" / name
+        assert sorted(f.name for f in directory.iterdir()) == ["config.json", "metrics.json",
+                                                               "model.safetensors"]
+        module, meta = load_steering(directory)
+        assert module.spec.name == name and meta["best_step"] == metrics[name]["best_step"]
+    # the saved fvs-transformer, re-validated with the same seeded noise, gives the recorded ADE
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        inputs = stages.runs.load_inputs()
+        val = stages.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
+        ctx = TensorContexts(list(val.window_ids), inputs.cache.get(list(val.window_ids)))
+    module, _ = load_steering(root / "data/models/fvs-transformer")
+    got = validate_steering(expert, module, val, ctx, p.fvs.train.val_seed, p.fvs.train.val_samples,
+                            p.fvs.alpha)
+    assert got["ade@6.4s"] == pytest.approx(metrics["fvs-transformer"]["val"]["ade@6.4s"], rel=1e-5)
+
+
+def test_every_model_is_an_mlflow_run_with_params_metrics_and_its_checkpoint(fvs_workspace, mlflow_store):
+    _, metrics, _ = fvs_workspace
+    client = MlflowClient(tracking_uri=mlflow_store)
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id])}
+    assert set(runs) == set(FVS + FAR)
+    for name, run in runs.items():
+        assert run.info.status == "FINISHED" and run.info.run_id == metrics[name]["mlflow_run_id"]
+        assert run.data.params["model"] == name and run.data.params["init"] == "sft-targeted"
+        assert run.data.params["n_params"] == str(metrics[name]["n_params"])
+        assert run.data.params["fvs.lambda_b"] == str(load_params(REPO / "params.yaml").fvs.lambda_b)
+        assert {"git.commit", "data.hash", "stage", "sft.init"} <= set(run.data.tags)
+        assert len(client.get_metric_history(run.info.run_id, "train/loss")) == metrics[name]["steps"]
+        assert run.data.metrics["best/ade_6.4s"] == pytest.approx(metrics[name]["val"]["ade@6.4s"])
+        assert "sft/ade_6.4s" in run.data.metrics and "train/bridge" in run.data.metrics
+        artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "model")}
+        assert "model/model.safetensors" in artifacts and "model/config.json" in artifacts
+
+
+def test_a_missing_sft_checkpoint_names_the_stage_to_run(smoke_data_workspace, tmp_path, monkeypatch):
+    _copy_inputs(smoke_data_workspace, tmp_path, ("data/windows", "data/splits", "data/cache", "params.yaml"))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(StageError, match=r"sft-targeted/model.safetensors not found: .*\(dvc repro sft\)"):
+        stages.fvs.main()
+
+
+@pytest.mark.parametrize(("key", "value"), [("lambda_b", -1.0), ("lambda_t", -0.1), ("lambda_nr", -2.0),
+                                            ("R_min", 0.0), ("R_min", -0.5), ("alpha", -0.1), ("beta", -1.0),
+                                            ("regularization", -1e-3)])
+def test_out_of_range_weights_are_refused_at_load_naming_the_key(key, value, tmp_path, monkeypatch):
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    raw["fvs"][key] = value
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ParamsError, match=rf"params.yaml: fvs\.{key}: must be"):
+        stages.fvs.main()

@@ -1,0 +1,445 @@
+"""The training loop every trained expert shares (Base, the three SFT runs, every sweep member).
+
+* AdamW (decay on matrices only), linear warm-up then cosine decay, global-norm gradient clipping,
+  a fixed update budget ``cfg.steps``;
+* deterministic batches: step s draws window positions ``[s*B, (s+1)*B)`` of an endless stream of
+  per-epoch permutations seeded by (seed, epoch), and its noise and flow times from (seed, s). A run
+  is therefore a pure function of (config, data, initial weights, thread count), and resuming at
+  step s replays exactly what an uninterrupted run would have done;
+* validation: ADE@6.4s (scenario-equal mean, metres) of one K-step Euler rollout per window from
+  fixed seeded noise (``cfg.val_seed``: the same noise for every model), decoded with D from the
+  window's v0; plus the flow-matching loss at fixed seeded (eps, tau). Run at step 0, every
+  ``val_every`` steps and at the end; the best checkpoint is the lowest validation ADE (ties: the
+  earlier), so selection never sees test data;
+* checkpoints: ``work_dir/last.safetensors`` (weights, optimizer state, best weights so far) +
+  ``last.json`` (step, losses, validation history, a fingerprint of config + data + init) every
+  ``checkpoint_every`` steps; the selected model goes to ``out_dir/model.safetensors`` +
+  ``config.json`` (truckvla.expert.save_expert). A run whose ``work_dir`` holds a checkpoint with
+  the same fingerprint resumes from it; the final weights equal an uninterrupted run's bit for bit;
+* a non-finite loss or gradient stops the run with :class:`NonFiniteLossError` naming the step and
+  the batch's window ids; the state before that step is written as the last good checkpoint.
+
+Contexts come from any :class:`ContextSource` (the embed cache, or :class:`TensorContexts` in tests);
+the windows a run needs are read once up front when they fit in ``PRELOAD_MAX_BYTES``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor
+from tqdm import tqdm
+
+from truckvla.actions import actions_to_trajectory
+from truckvla.config import TrainConfig
+from truckvla.datasets import WindowSet
+from truckvla.expert import ActionExpert, CheckpointError, check_state_fits, save_expert, state_fingerprint
+from truckvla.flow import best_of, cfm_loss, sample_tau
+from truckvla.metrics import ade, fde, scenario_equal_mean
+
+PRELOAD_MAX_BYTES = 1 << 30  # contexts of a run up to 1 GiB are held in memory, else read per batch
+VAL_BATCH = 64  # windows per validation forward
+LAST = "last"
+VAL_METRIC = "ade@6.4s"
+
+MetricSink = Callable[[dict[str, float], int], None]
+
+__all__ = ["ContextSource", "NonFiniteLossError", "TensorContexts", "TrainResult", "lr_factor",
+           "batch_indices", "step_generator", "validate", "train_expert", "VAL_METRIC"]
+
+
+class ContextSource(Protocol):
+    """Random access to cached context tokens (truckvla.cache.ContextCache satisfies it)."""
+
+    @property
+    def n_tokens(self) -> int: ...
+
+    @property
+    def dim(self) -> int: ...
+
+    def __contains__(self, window_id: str) -> bool: ...
+
+    def get(self, window_ids: Sequence[str]) -> Tensor:
+        """[len(window_ids), n_tokens, dim] float32."""
+        ...
+
+
+class TensorContexts:
+    """An in-memory ContextSource over a [N, M, C] tensor (tests, benchmarks)."""
+
+    def __init__(self, window_ids: Sequence[str], tokens: Tensor):
+        if tokens.dim() != 3 or tokens.shape[0] != len(window_ids):
+            raise ValueError(f"tokens must be [{len(window_ids)}, M, C], got {tuple(tokens.shape)}")
+        self._row = {w: i for i, w in enumerate(window_ids)}
+        self._tokens = tokens.float()
+        self.window_ids = list(window_ids)
+
+    @property
+    def n_tokens(self) -> int:
+        return self._tokens.shape[1]
+
+    @property
+    def dim(self) -> int:
+        return self._tokens.shape[2]
+
+    def __contains__(self, window_id: str) -> bool:
+        return window_id in self._row
+
+    def get(self, window_ids: Sequence[str]) -> Tensor:
+        try:
+            rows = [self._row[w] for w in window_ids]
+        except KeyError as e:
+            raise KeyError(f"window {e.args[0]} is not in the context source") from None
+        return self._tokens[rows]
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or gradient became NaN/Inf; the run stopped with its last good checkpoint kept."""
+
+    def __init__(self, step: int, window_ids: Sequence[str], what: str, checkpoint: Path | None):
+        self.step, self.window_ids, self.checkpoint = step, list(window_ids), checkpoint
+        kept = f"; last good checkpoint (state before step {step}): {checkpoint}" if checkpoint else ""
+        super().__init__(f"non-finite {what} at step {step}; batch windows: {', '.join(self.window_ids)}{kept}")
+
+
+@dataclass
+class TrainResult:
+    best_step: int  # step of the selected (lowest validation ADE) weights; 0 = the initialization
+    best_val: dict[str, float]  # validation metrics at best_step
+    final_val: dict[str, float]  # validation metrics after the last step
+    history: list[dict] = field(default_factory=list)  # [{"step", "ade@6.4s", "fde@6.4s", "fm_loss"}]
+    losses: list[float] = field(default_factory=list)  # training FM loss of every step
+    resumed_from: int | None = None  # the step a resumed run started at
+    wall_s: float = 0.0  # time of this call (training, validation, checkpoints)
+    train_s: float = 0.0  # time inside optimizer steps only (this call)
+    checkpoint: Path | None = None  # out_dir/model.safetensors
+
+    def steps_per_s(self, steps: int) -> float:
+        return steps / self.train_s if self.train_s else math.nan
+
+
+# ------------------------------------------------------------------------------------ schedule & data
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Multiplier of cfg.lr at (0-based) step: linear warm-up, then cosine to min_lr_ratio."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    span = max(cfg.steps - cfg.warmup_steps, 1)
+    progress = min((step - cfg.warmup_steps) / span, 1.0)
+    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _seed(*parts: int) -> int:
+    digest = hashlib.blake2b(":".join(map(str, parts)).encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
+
+
+def step_generator(seed: int, step: int, purpose: int = 0) -> torch.Generator:
+    """The generator of one step's noise and flow times: a pure function of (seed, step)."""
+    return torch.Generator().manual_seed(_seed(seed, step, purpose))
+
+
+class _BatchStream:
+    """Window positions of step s: [s*B, (s+1)*B) of concatenated per-epoch permutations."""
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        self.n, self.b, self.seed = n, batch_size, seed
+        self._perms: dict[int, Tensor] = {}
+
+    def _perm(self, epoch: int) -> Tensor:
+        if epoch not in self._perms:
+            if len(self._perms) > 4:
+                self._perms.pop(min(self._perms))
+            gen = torch.Generator().manual_seed(_seed(self.seed, epoch, 1))
+            self._perms[epoch] = torch.randperm(self.n, generator=gen)
+        return self._perms[epoch]
+
+    def __call__(self, step: int) -> Tensor:
+        pos = torch.arange(step * self.b, (step + 1) * self.b)
+        epochs, offsets = pos // self.n, pos % self.n
+        out = torch.empty(self.b, dtype=torch.long)
+        for e in epochs.unique().tolist():
+            sel = epochs == e
+            out[sel] = self._perm(e)[offsets[sel]]
+        return out
+
+
+def batch_indices(step: int, n: int, batch_size: int, seed: int) -> Tensor:
+    """The training-set rows of step `step` (see _BatchStream); deterministic."""
+    return _BatchStream(n, batch_size, seed)(step)
+
+
+class _Contexts:
+    """The contexts of one window set: preloaded into one tensor when small enough."""
+
+    def __init__(self, source: ContextSource, window_ids: Sequence[str], chunk: int = 512):
+        self.source, self.window_ids = source, list(window_ids)
+        nbytes = len(self.window_ids) * source.n_tokens * source.dim * 4
+        self.tokens: Tensor | None = None
+        if nbytes <= PRELOAD_MAX_BYTES:
+            parts = [source.get(self.window_ids[i:i + chunk]) for i in range(0, len(self.window_ids), chunk)]
+            self.tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
+
+    def __getitem__(self, rows: Tensor) -> Tensor:
+        if self.tokens is not None:
+            return self.tokens[rows]
+        return self.source.get([self.window_ids[i] for i in rows.tolist()]).float()
+
+
+# ------------------------------------------------------------------------------------------ validation
+
+
+def _val_noise(n: int, samples: int, horizon: int, seed: int) -> Tensor:
+    return torch.randn(n, samples, horizon, 2, generator=torch.Generator().manual_seed(seed))
+
+
+@torch.no_grad()
+def validate(expert: ActionExpert, windows: WindowSet, contexts: ContextSource | _Contexts, seed: int,
+             samples: int = 1, steps: int | None = None) -> dict[str, float]:
+    """Seeded-noise validation: ADE@6.4s / FDE@6.4s (scenario-equal means, metres) of `samples` Euler
+    rollouts per window (noise drawn with `seed` in window order, errors averaged over the draws;
+    all draws of a window share its context in one batch), and the FM loss at seeded (eps, tau).
+    Deterministic for a given expert, window set, seed and sample count."""
+    if len(windows) == 0:
+        raise ValueError("validation set is empty")
+    ctx = contexts if isinstance(contexts, _Contexts) else _Contexts(contexts, windows.window_ids)
+    was_training = expert.training
+    expert.eval()
+    noise = _val_noise(len(windows), samples, expert.horizon, seed)
+    fm_gen = torch.Generator().manual_seed(_seed(seed, 2))
+    eps = torch.randn(len(windows), expert.horizon, 2, generator=fm_gen)
+    tau = sample_tau(len(windows), fm_gen, "uniform")
+    ades, fdes, fm = [], [], 0.0
+    per_batch = max(VAL_BATCH // samples, 1)
+    for start in range(0, len(windows), per_batch):
+        rows = torch.arange(start, min(start + per_batch, len(windows)))
+        memory = expert.encode_context(ctx[rows])
+        actions = best_of(expert, memory, noise[rows], steps=steps)  # [b, S, 64, 2]
+        pred = actions_to_trajectory(actions, windows.v0[rows, None], check_finite=False)
+        gt = windows.future[rows, None].expand_as(pred)
+        ades.append(ade(pred, gt).mean(1))
+        fdes.append(fde(pred, gt).mean(1))
+        loss = cfm_loss(expert, windows.actions[rows], memory, eps=eps[rows], tau=tau[rows])
+        fm += float(loss) * len(rows)
+    expert.train(was_training)
+    out = {
+        VAL_METRIC: scenario_equal_mean(torch.cat(ades), windows.scenario_ids),
+        "fde@6.4s": scenario_equal_mean(torch.cat(fdes), windows.scenario_ids),
+        "fm_loss": fm / len(windows),
+    }
+    if not all(math.isfinite(v) for v in out.values()):
+        raise NonFiniteLossError(-1, windows.window_ids[:8], f"validation metrics {out}", None)
+    return out
+
+
+# --------------------------------------------------------------------------------------- checkpoints
+
+
+def _optimizer(expert: ActionExpert, cfg: TrainConfig) -> torch.optim.AdamW:
+    decay = [p for p in expert.parameters() if p.dim() >= 2]
+    no_decay = [p for p in expert.parameters() if p.dim() < 2]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
+
+
+def _fingerprint(expert: ActionExpert, cfg: TrainConfig, train: WindowSet, val: WindowSet, init: str,
+                 extra: dict | None) -> str:
+    h = hashlib.md5()
+    payload = {"spec": expert.spec(), "train": asdict(cfg), "init": init, "extra": extra or {},
+               "train_windows": list(train.window_ids), "val_windows": list(val.window_ids)}
+    h.update(json.dumps(payload, sort_keys=True).encode())
+    for t in (train.actions, val.actions, train.v0, val.v0):
+        h.update(t.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _save_last(work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer, best_state: dict[str, Tensor],
+               meta: dict) -> Path:
+    work_dir.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model/{k}": v.detach().clone() for k, v in expert.state_dict().items()}
+    tensors.update({f"best/{k}": v for k, v in best_state.items()})
+    opt_state = opt.state_dict()
+    for idx, st in opt_state["state"].items():
+        for key, value in st.items():
+            tensors[f"optim/{idx}/{key}"] = value.detach().clone().reshape(-1) if value.dim() == 0 else value
+    groups = opt_state["param_groups"]
+    weights = work_dir / f"{LAST}.safetensors"
+    tmp = weights.with_suffix(".tmp")
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
+    tmp.replace(weights)
+    (work_dir / f"{LAST}.json.tmp").write_text(json.dumps({**meta, "param_groups": groups}) + "\n")
+    (work_dir / f"{LAST}.json.tmp").replace(work_dir / f"{LAST}.json")
+    return weights
+
+
+def _load_last(work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer,
+               fingerprint: str) -> tuple[dict, dict[str, Tensor]] | None:
+    weights, meta_path = work_dir / f"{LAST}.safetensors", work_dir / f"{LAST}.json"
+    if not (weights.is_file() and meta_path.is_file()):
+        return None
+    meta = json.loads(meta_path.read_text())
+    if meta.get("fingerprint") != fingerprint:
+        print(f"note: {weights} belongs to another run (config, data or init differ); starting fresh")
+        return None
+    tensors = load_file(str(weights))
+    model = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
+    best = {k[len("best/"):]: v for k, v in tensors.items() if k.startswith("best/")}
+    check_state_fits(expert, model, meta.get("spec"), str(weights))
+    expert.load_state_dict(model)
+    state: dict[int, dict[str, Tensor]] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim/"):
+            _, idx, key = k.split("/")
+            state.setdefault(int(idx), {})[key] = v.reshape(()) if key == "step" else v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    return meta, best
+
+
+# ------------------------------------------------------------------------------------------ the loop
+
+
+def train_expert(
+    expert: ActionExpert,
+    train: WindowSet,
+    val: WindowSet,
+    contexts: ContextSource,
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    *,
+    work_dir: str | Path | None = None,
+    init: str = "scratch",
+    fingerprint_extra: dict | None = None,
+    meta: dict | None = None,
+    log: MetricSink | None = None,
+    progress: bool = True,
+    desc: str = "train",
+    stop_after: int | None = None,
+) -> TrainResult:
+    """Train `expert` in place on `train` for cfg.steps updates, select on `val`, save to `out_dir`.
+
+    `init` names the initialization (e.g. "base:<md5>") for the resume fingerprint and the saved
+    config; `fingerprint_extra` adds anything else that must match to resume (e.g. data hashes).
+    `log(metrics, step)` receives {"train/fm_loss", "train/lr", "train/grad_norm"} every step and
+    {"val/ade@6.4s", ...} at each validation. `stop_after` ends the call after that many steps
+    (simulates an interruption; the run can be resumed). Returns the TrainResult; the selected
+    weights end up in the expert and in ``out_dir/model.safetensors``.
+    """
+    if len(train) == 0:
+        raise ValueError("the training set is empty")
+    out_dir = Path(out_dir)
+    work_dir = Path(work_dir) if work_dir is not None else out_dir / "checkpoint"
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    try:
+        return _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerprint_extra, meta or {},
+                      log, progress, desc, stop_after)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerprint_extra, meta, log, progress,
+           desc, stop_after) -> TrainResult:
+    t_call = time.perf_counter()
+    if contexts.n_tokens <= 0 or contexts.dim != expert.context_dim:
+        raise CheckpointError(f"context tokens are [{contexts.n_tokens}, {contexts.dim}] but the expert "
+                              f"projects context width {expert.context_dim}")
+    init_fp = state_fingerprint(expert.state_dict())
+    fingerprint = _fingerprint(expert, cfg, train, val, f"{init}:{init_fp}", fingerprint_extra)
+    opt = _optimizer(expert, cfg)
+    train_ctx = _Contexts(contexts, train.window_ids)
+    val_ctx = _Contexts(contexts, val.window_ids)
+    stream = _BatchStream(len(train), cfg.batch_size, cfg.seed)
+
+    resumed = _load_last(work_dir, expert, opt, fingerprint)
+    if resumed is not None:
+        state, best_state = resumed
+        start, losses, history = state["step"], state["losses"], state["history"]
+        best_step, best_val = state["best_step"], state["best_val"]
+        print(f"{desc}: resuming from {work_dir / LAST}.safetensors at step {start}/{cfg.steps}")
+    else:
+        start, losses, history = 0, [], []
+        first = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
+        history.append({"step": 0, **first})
+        best_step, best_val = 0, first
+        best_state = {k: v.detach().clone() for k, v in expert.state_dict().items()}
+        if log:
+            log({f"val/{k}": v for k, v in first.items()}, 0)
+
+    def snapshot(step: int) -> dict:
+        return {"fingerprint": fingerprint, "spec": expert.spec(), "step": step, "losses": losses,
+                "history": history, "best_step": best_step, "best_val": best_val}
+
+    end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
+    expert.train()
+    train_s = 0.0
+    bar = tqdm(total=cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, leave=False,
+               dynamic_ncols=True, mininterval=0.5)
+    try:
+        for step in range(start, end):
+            t0 = time.perf_counter()
+            rows = stream(step)
+            gen = step_generator(cfg.seed, step)
+            factor = lr_factor(step, cfg)
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr * factor
+            loss = cfm_loss(expert, train.actions[rows], train_ctx[rows], generator=gen,
+                            schedule=cfg.tau_schedule)
+            bad = None if torch.isfinite(loss) else "loss"
+            if bad is None:
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                max_norm = cfg.grad_clip if cfg.grad_clip > 0 else math.inf
+                grad_norm = torch.nn.utils.clip_grad_norm_(expert.parameters(), max_norm)
+                if not torch.isfinite(grad_norm):
+                    bad = "gradient norm"
+            if bad is not None:
+                ids = [train.window_ids[i] for i in rows.tolist()]
+                kept = _save_last(work_dir, expert, opt, best_state, snapshot(step))
+                raise NonFiniteLossError(step, ids, bad, kept)
+            opt.step()
+            train_s += time.perf_counter() - t0
+            losses.append(float(loss.detach()))
+            done = step + 1
+            if log:
+                log({"train/fm_loss": losses[-1], "train/lr": cfg.lr * factor, "train/grad_norm": float(grad_norm)},
+                    done)
+            if done % cfg.val_every == 0 or done == cfg.steps:
+                current = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
+                history.append({"step": done, **current})
+                if log:
+                    log({f"val/{k}": v for k, v in current.items()}, done)
+                if current[VAL_METRIC] < best_val[VAL_METRIC]:
+                    best_step, best_val = done, current
+                    best_state = {k: v.detach().clone() for k, v in expert.state_dict().items()}
+                bar.set_postfix(loss=f"{losses[-1]:.3f}", val_ade=f"{current[VAL_METRIC]:.2f}")
+            elif done % 10 == 0:
+                bar.set_postfix(loss=f"{losses[-1]:.3f}", val_ade=f"{history[-1][VAL_METRIC]:.2f}")
+            if done % cfg.checkpoint_every == 0 or done == end:
+                _save_last(work_dir, expert, opt, best_state, snapshot(done))
+            bar.update(1)
+    finally:
+        bar.close()
+
+    result = TrainResult(best_step, best_val, history[-1], history, losses,
+                         resumed_from=start if resumed is not None else None, train_s=train_s)
+    if end < cfg.steps:  # interrupted on purpose (stop_after): resumable, nothing final written
+        result.wall_s = time.perf_counter() - t_call
+        return result
+    expert.load_state_dict(best_state)
+    config = {"train": asdict(cfg), "init": init, "init_fingerprint": init_fp, "best_step": best_step,
+              "best_val": best_val, "final_val": history[-1], "n_train_windows": len(train),
+              "n_val_windows": len(val), "context_tokens": contexts.n_tokens, **meta}
+    result.checkpoint = save_expert(out_dir, expert, config)
+    result.wall_s = time.perf_counter() - t_call
+    return result
