@@ -145,14 +145,14 @@ fvs:                     # Stage II on the frozen sft-targeted expert: FVS and t
     heads: 4
     ffn_width: 64
   train:                 # the same data, optimizer and update budget for all four models
-    steps: 60
+    steps: 240
     batch_size: 16
     lr: 2.0e-3
     weight_decay: 0.01
-    warmup_steps: 5
+    warmup_steps: 10
     min_lr_ratio: 0.1
     grad_clip: 1.0
-    val_every: 30
+    val_every: 80
     val_max_windows: 100
     val_samples: 1
     seed: 3
@@ -205,10 +205,10 @@ profiles:
     fvs:
       eta_max_windows: 0
       train:
-        steps: 30
+        steps: 24
         batch_size: 16
         warmup_steps: 3
-        val_every: 15
+        val_every: 12
         val_max_windows: 0
         val_samples: 4
         threads: 1

@@ -84,13 +84,14 @@ def subset(source: Path, directory: Path, limit: int) -> Path:
     return write_windows(directory, rows, stores)
 
 
-def rate(fn, n_items: int, seconds: float = 4.0) -> float:
+def rate(fn, n_items: int, seconds: float = 4.0) -> str:
+    """Items per wall second and per CPU second of this process (the latter is robust to other load)."""
     fn()  # warm-up
-    n, start = 0, time.perf_counter()
+    n, start, cpu = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         fn()
         n += n_items
-    return n / (time.perf_counter() - start)
+    return f"{n / (time.perf_counter() - start):7.1f} {n / (time.process_time() - cpu):9.1f}"
 
 
 def backbone_routes(images: np.ndarray, history: np.ndarray) -> None:
@@ -112,17 +113,17 @@ def backbone_routes(images: np.ndarray, history: np.ndarray) -> None:
         ("BN folded, channels_last, 128/forward", lambda: backbone.features(x128), 128),
         ("encode(), 8 windows (BN folded, 16/forward)", lambda: backbone.encode(images, history), 128),
     ]
-    print("backbone alone (decoded images in memory), images/s:")
+    print(f"backbone alone (decoded images in memory) {'images/s':>41s}  /cpu-s")
     threads = torch.get_num_threads()
     with torch.inference_mode():
         for n_threads in (1, 2):
             torch.set_num_threads(n_threads)
             for label, fn, n in routes:
-                print(f"  {n_threads} thread(s)  {label:44s} {rate(fn, n, 3.0):7.1f}")
+                print(f"  {n_threads} thread(s)  {label:44s} {rate(fn, n, 3.0)}")
         tune_malloc()  # what the stage's workers do (process-wide, so measured last)
         torch.set_num_threads(1)
         for label, fn, n in routes[-3:]:
-            print(f"  1 thread(s)  {label + ' + malloc tuned':44s} {rate(fn, n, 3.0):7.1f}")
+            print(f"  1 thread(s)  {label[:29] + ', malloc tuned':44s} {rate(fn, n, 3.0)}")
     torch.set_num_threads(threads)
     print("  (2 workers x 1 thread, the stage's default, is measured end to end below)")
 
@@ -132,7 +133,7 @@ class TreeRSS(threading.Thread):
 
     def __init__(self):
         super().__init__(daemon=True)
-        self.peak, self._stop = 0, threading.Event()
+        self.peak, self._done = 0, threading.Event()
 
     @staticmethod
     def total() -> int:
@@ -152,7 +153,7 @@ class TreeRSS(threading.Thread):
         return sum(rss.get(pid, 0) for pid in tree)
 
     def run(self):
-        while not self._stop.wait(0.2):
+        while not self._done.wait(0.2):
             self.peak = max(self.peak, self.total())
 
     def __enter__(self):
@@ -160,7 +161,7 @@ class TreeRSS(threading.Thread):
         return self
 
     def __exit__(self, *exc):
-        self._stop.set()
+        self._done.set()
         self.join()
 
 
@@ -173,6 +174,7 @@ def stage(cfg, windows: Path, tmp: Path, n_windows: int) -> Path:
         label = "2 workers x 1 thread" if n_workers == 2 else "1 process x 1 thread"
         verdict = "ok" if r["images_per_s"] >= TARGET_IMAGES_S else "MISSED"
         print(f"  {label}: {r['images_per_s']:7.1f} images/s  {r['windows_per_s']:6.2f} windows/s  "
+              f"{r['images_per_cpu_s']:6.1f} images/cpu-s  "
               f"(stage wall {r['seconds']:.1f} s incl. start-up; target >= {TARGET_IMAGES_S}: {verdict}); "
               f"peak memory of the process tree {memory.peak / 2**20:.0f} MB")
     again = embed(cfg, windows, tmp / "cache-2")
@@ -218,8 +220,11 @@ def main() -> None:
             windows = synth_windows(tmp, args.logs)
         ids = pq.read_table(windows / "windows.parquet", columns=["window_id"])["window_id"].to_pylist()
         images, history = WindowSource(windows).load(ids[:8])
+        print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (other work on the machine "
+              "lowers the wall-clock rates; the per-CPU-second rates are what this code costs)")
         backbone_routes(images, history)
         cache_report(stage(cfg, windows, tmp, len(ids)), ids)
+        print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

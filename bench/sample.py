@@ -67,17 +67,25 @@ def main() -> None:
         r_batched = rate(batched, b)
         r_loop = rate(loop, 2)
         r_mid = rate(loop_window_batched, b)
-        same = torch.allclose(best_of(expert, z[:2], noise[:2])[:, 3], euler_sample(expert, z[:2], noise[:2, 3]).actions,
-                              atol=1e-5)
-    print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, expert d={params.expert.d_model} "
-          f"layers={params.expert.n_layers}, K={params.expert.sample_steps}, {CANDIDATES} candidates, "
-          f"context {n_tokens} x {dim}")
+        same = torch.allclose(
+            best_of(expert, z[:2], noise[:2])[:, 3],
+            euler_sample(expert, z[:2], noise[:2, 3]).actions,
+            atol=1e-5,
+        )
+    print(
+        f"torch {torch.__version__}, threads={torch.get_num_threads()}, expert d={params.expert.d_model} "
+        f"layers={params.expert.n_layers}, K={params.expert.sample_steps}, {CANDIDATES} candidates, "
+        f"context {n_tokens} x {dim}"
+    )
     print(f"batched best-of-{CANDIDATES} ({b} windows x {CANDIDATES} per batch): {r_batched:8.1f} windows/s")
     print(f"per-candidate loop (1 rollout per call)           : {r_loop:8.1f} windows/s")
     print(f"loop over candidates, windows batched ({b})       : {r_mid:8.1f} windows/s")
     speedup = r_batched / r_loop
-    print(f"batched vs per-candidate loop: {speedup:.1f}x (target >= {TARGET:.0f}x: {'met' if speedup >= TARGET else 'NOT met'}); "
-          f"batched equals a single-candidate rollout: {same}")
+    print(
+        f"batched vs per-candidate loop: {speedup:.1f}x "
+        f"(target >= {TARGET:.0f}x: {'met' if speedup >= TARGET else 'NOT met'}); "
+        f"batched equals a single-candidate rollout: {same}"
+    )
 
 
 if __name__ == "__main__":

@@ -30,16 +30,16 @@ from truckvla.training import TensorContexts, train_expert, validate
 TARGET_SHARE = 0.40
 
 
-def matmul_peak_gflops(threads: int, n: int = 2048, seconds: float = 1.5) -> float:
-    """Best fp32 GEMM rate over a few square sizes (GFLOP/s)."""
+def matmul_peak_gflops(threads: int, seconds: float = 2.0) -> float:
+    """Best fp32 GEMM rate over a few square sizes (GFLOP/s): the machine's practical peak."""
     torch.set_num_threads(threads)
     best = 0.0
-    for size in (1024, n):
+    for size in (512, 1024, 2048):
         a, b = torch.randn(size, size), torch.randn(size, size)
         for _ in range(2):
             a @ b
         reps, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds / 2:
+        while time.perf_counter() - start < seconds / 3:
             a @ b
             reps += 1
         best = max(best, 2 * size**3 * reps / (time.perf_counter() - start) / 1e9)
@@ -53,9 +53,19 @@ def synthetic(n: int, n_tokens: int, dim: int, seed: int = 0):
     future = actions_to_trajectory(norm, v0)
     t = torch.arange(-15, 1) * 0.1
     history = torch.stack((v0[:, None] * t, torch.zeros(n, 16), torch.zeros(n, 16)), -1)
-    rows = [{"window_id": f"w{i:05d}", "scenario_id": f"s{i // 5:04d}", "corpus": "c", "family": "general",
-             "vehicle": "truck", "t0": 0.0, "history": history[i].flatten().tolist(),
-             "future": future[i].flatten().tolist()} for i in range(n)]
+    rows = [
+        {
+            "window_id": f"w{i:05d}",
+            "scenario_id": f"s{i // 5:04d}",
+            "corpus": "c",
+            "family": "general",
+            "vehicle": "truck",
+            "t0": 0.0,
+            "history": history[i].flatten().tolist(),
+            "future": future[i].flatten().tolist(),
+        }
+        for i in range(n)
+    ]
     windows = window_set_from_rows(rows)
     return windows, TensorContexts(windows.window_ids, torch.randn(n, n_tokens, dim, generator=g))
 
@@ -63,9 +73,17 @@ def synthetic(n: int, n_tokens: int, dim: int, seed: int = 0):
 def time_training(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int) -> tuple[float, ActionExpert]:
     torch.manual_seed(0)
     expert = ActionExpert(cfg, contexts.dim)
-    run_cfg = dataclasses.replace(train_cfg, steps=steps, warmup_steps=min(train_cfg.warmup_steps, steps - 1),
-                                  val_every=10**9, checkpoint_every=10**9)
-    train, val = windows.subset(range(len(windows) - 64)), windows.subset(range(len(windows) - 64, len(windows)))
+    run_cfg = dataclasses.replace(
+        train_cfg,
+        steps=steps,
+        warmup_steps=min(train_cfg.warmup_steps, steps - 1),
+        val_every=10**9,
+        checkpoint_every=10**9,
+    )
+    train, val = (
+        windows.subset(range(len(windows) - 64)),
+        windows.subset(range(len(windows) - 64, len(windows))),
+    )
     with tempfile.TemporaryDirectory() as tmp:
         warm = dataclasses.replace(run_cfg, steps=5, warmup_steps=1)
         train_expert(ActionExpert(cfg, contexts.dim), train, val, contexts, warm, tmp + "/w", progress=False)
@@ -76,7 +94,9 @@ def time_training(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int) -
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--threads", type=int, default=0, help="0 = the profile's sft.train.threads (0 = all cores)")
+    ap.add_argument(
+        "--threads", type=int, default=0, help="0 = the profile's sft.train.threads (0 = all cores)"
+    )
     ap.add_argument("--batch", type=int, default=0, help="0 = the default profile's sft.train.batch_size")
     ap.add_argument("--sizes", action="store_true", help="also time other expert sizes")
     args = ap.parse_args()
@@ -95,19 +115,26 @@ def main() -> None:
     configs = [params.expert]
     if args.sizes:
         e = params.expert
-        configs += [dataclasses.replace(e, n_layers=3), dataclasses.replace(e, n_layers=4),
-                    dataclasses.replace(e, d_model=192, n_layers=3), dataclasses.replace(e, d_model=256, n_layers=4),
-                    dataclasses.replace(e, d_model=96, n_layers=2)]
+        configs += [
+            dataclasses.replace(e, n_layers=3),
+            dataclasses.replace(e, n_layers=4),
+            dataclasses.replace(e, d_model=192, n_layers=3),
+            dataclasses.replace(e, d_model=256, n_layers=4),
+            dataclasses.replace(e, d_model=96, n_layers=2),
+        ]
     for i, cfg in enumerate(configs):
         sec, expert = time_training(cfg, train_cfg, windows, contexts, args.steps)
         b = train_cfg.batch_size
         flops = 3 * expert.flops_per_sample(n_tokens) * b
         gflops = flops / sec / 1e9
         tag = "chosen" if i == 0 else "      "
-        print(f"{tag} d={cfg.d_model} layers={cfg.n_layers} heads={cfg.n_heads} ffn={cfg.ffn_mult}x "
-              f"params={expert.n_params() / 1e6:.2f}M batch={b}: {1 / sec:6.2f} steps/s {b / sec:7.0f} samples/s "
-              f"{sec * 1e3:6.1f} ms/step {gflops:6.1f} GFLOP/s = {gflops / peak:5.1%} of peak; "
-              f"{train_cfg.steps} steps = {train_cfg.steps * sec:5.1f} s")
+        print(
+            f"{tag} d={cfg.d_model} layers={cfg.n_layers} heads={cfg.n_heads} ffn={cfg.ffn_mult}x "
+            f"params={expert.n_params() / 1e6:.2f}M batch={b}: {1 / sec:6.2f} steps/s "
+            f"{b / sec:7.0f} samples/s "
+            f"{sec * 1e3:6.1f} ms/step {gflops:6.1f} GFLOP/s = {gflops / peak:5.1%} of peak; "
+            f"{train_cfg.steps} steps = {train_cfg.steps * sec:5.1f} s"
+        )
         if i == 0:
             chosen = (gflops, expert)
     gflops, expert = chosen

@@ -21,14 +21,27 @@ def main() -> None:
     cfg = p.base
     inputs = load_inputs()
     if cfg.corpus not in inputs.manifest["corpora"]:
-        raise StageError(f"base.corpus: {cfg.corpus!r} is not a corpus of the split manifest "
-                         f"({sorted(inputs.manifest['corpora'])})")
+        raise StageError(
+            f"base.corpus: {cfg.corpus!r} is not a corpus of the split manifest "
+            f"({sorted(inputs.manifest['corpora'])})"
+        )
     train = split_windows(inputs, cfg.corpus, "train")
     val = split_windows(inputs, cfg.corpus, "val")
     extra = {"truck_val": split_windows(inputs, TRUCK_VAL, "val")} if cfg.corpus != TRUCK_VAL else {}
     expert = new_expert(p.expert, inputs.cache.dim, cfg.train.seed)
-    train_model(NAME, stage="base", params=p, train_cfg=cfg.train, expert=expert, init=f"seed:{cfg.train.seed}",
-                train=train, val=val, inputs=inputs, tracker=Tracker(p.profile), extra_val=extra)
+    train_model(
+        NAME,
+        stage="base",
+        params=p,
+        train_cfg=cfg.train,
+        expert=expert,
+        init=f"seed:{cfg.train.seed}",
+        train=train,
+        val=val,
+        inputs=inputs,
+        tracker=Tracker(p.profile),
+        extra_val=extra,
+    )
 
 
 if __name__ == "__main__":

@@ -84,6 +84,8 @@ class WindowSource:
     def load(self, window_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         images, history = [], []
         for w in window_ids:
+            if w not in self.rows:
+                raise KeyError(f"window {w!r} is not in {self.windows_dir / 'windows.parquet'}")
             row = self.rows[w]
             corpus = row["corpus"]
             if corpus not in self._stores:
@@ -128,10 +130,11 @@ def _init_worker(cfg: EmbedConfig) -> None:
 def encode_task(task: list[tuple[str, list[bytes], np.ndarray]]):
     """Decode and encode a task of windows.
 
-    Returns ([(window_id, fp16 tokens or None, skip reason or None)], encode calls, images encoded).
+    Returns ([(window_id, fp16 tokens or None, skip reason or None)], encode calls, images encoded,
+    CPU seconds).
     """
     assert _backbone is not None, "worker not initialised"
-    calls_before = forward_calls()
+    calls_before, cpu = forward_calls(), time.process_time()
     done, images, history = [], [], []
     for window_id, jpegs, hist in task:
         try:
@@ -149,7 +152,7 @@ def encode_task(task: list[tuple[str, list[bytes], np.ndarray]]):
         history.append(hist)
     z = _backbone.encode(np.stack(images), np.stack(history)).to(torch.float16).numpy() if images else None
     out = [(w, None if slot is None else z[slot], reason) for w, slot, reason in done]
-    return out, forward_calls() - calls_before, len(images) * N_IMAGES
+    return out, forward_calls() - calls_before, len(images) * N_IMAGES, time.process_time() - cpu
 
 
 # --- the stage ------------------------------------------------------------------------------------
@@ -228,15 +231,16 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
 
     tasks = [todo[i : i + cfg.batch_windows] for i in range(0, len(todo), cfg.batch_windows)]
     n_workers = min(workers(cfg.workers), max(1, len(tasks)))
-    embedded, calls, images, encode_seconds = 0, 0, 0, 0.0
+    embedded, calls, images, cpu_seconds = 0, 0, 0, 0.0
     progress = tqdm(total=len(todo), desc=f"embed {backbone.backbone_id}", unit="window", disable=not todo)
     t_encode = time.perf_counter()
 
     def collect(results):
-        nonlocal embedded, calls, images
-        for out, n_calls, n_images in results:
+        nonlocal embedded, calls, images, cpu_seconds
+        for out, n_calls, n_images, n_cpu in results:
             calls += n_calls
             images += n_images
+            cpu_seconds += n_cpu
             for w, z, reason in out:
                 if z is None:
                     skipped.append({"window_id": w, "reason": reason})
@@ -290,6 +294,8 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
         "seconds": round(time.perf_counter() - start, 2),
         "images_per_s": round(images / encode_seconds, 1) if images else None,
         "windows_per_s": round(embedded / encode_seconds, 2) if embedded else None,
+        "encode_cpu_seconds": round(cpu_seconds, 1),  # worker CPU time (decode + encode): load-independent
+        "images_per_cpu_s": round(images / cpu_seconds, 1) if images else None,
         "skips": skipped,
     }
     write_json(directory / REPORT_FILE, report)

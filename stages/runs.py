@@ -25,7 +25,7 @@ import torch
 from stages.common import StageError, write_json
 from stages.tracking import Tracker, data_hashes, git_commit
 from truckvla.config import ExpertConfig, Params, TrainConfig
-from truckvla.datasets import WindowSet, load_windows
+from truckvla.datasets import WindowSet, WindowTable, read_window_table
 from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fingerprint
 from truckvla.training import VAL_METRIC, ContextSource, NonFiniteLossError, train_expert, validate
 
@@ -40,11 +40,10 @@ METRICS_FILE = "metrics.json"
 @dataclass
 class Inputs:
     manifest: dict
-    windows: WindowSet  # every window of the table that has a cached context
+    table: WindowTable  # the window table (targets are computed per selected split)
     cache: ContextSource
     cache_dir: Path
     data_tags: dict[str, str]  # data.hash and per-input md5s (MLflow tags, resume fingerprint)
-    dropped: int  # windows of the table without a cached context
 
 
 def open_cache(root: Path = CACHE_ROOT) -> tuple[ContextSource, Path]:
@@ -52,13 +51,16 @@ def open_cache(root: Path = CACHE_ROOT) -> tuple[ContextSource, Path]:
     try:
         from truckvla.cache import ContextCache, active_cache_dir
     except ImportError as e:  # pragma: no cover - the embed issue ships it
-        raise StageError(f"the context cache code is missing ({e}); run the embed stage first (dvc repro embed)") \
-            from None
+        raise StageError(
+            f"the context cache code is missing ({e}); run the embed stage first (dvc repro embed)"
+        ) from None
     try:
         directory = Path(active_cache_dir(str(root)))
         return ContextCache(directory), directory
     except FileNotFoundError as e:
-        raise StageError(f"context cache not found ({e}): run the embed stage first (dvc repro embed)") from None
+        raise StageError(
+            f"context cache not found ({e}): run the embed stage first (dvc repro embed)"
+        ) from None
 
 
 def load_inputs(cache: tuple[ContextSource, Path] | None = None) -> Inputs:
@@ -69,26 +71,35 @@ def load_inputs(cache: tuple[ContextSource, Path] | None = None) -> Inputs:
         raise StageError(f"{MANIFEST} not found: run the split stage first (dvc repro split)")
     source, cache_dir = cache if cache is not None else open_cache()
     manifest = json.loads(MANIFEST.read_text())
-    table = load_windows(WINDOWS)
-    cached = [i for i, w in enumerate(table.window_ids) if w in source]
+    table = read_window_table(WINDOWS)
     # The cache index names every window with the hash of its inputs, so it and backbone.json pin the cache.
-    tags = data_hashes({"windows": WINDOWS, "splits": MANIFEST, "cache_index": cache_dir / "index.parquet",
-                        "backbone": cache_dir / "backbone.json"})
-    return Inputs(manifest, table.subset(cached), source, cache_dir, tags, len(table) - len(cached))
+    tags = data_hashes(
+        {
+            "windows": WINDOWS,
+            "splits": MANIFEST,
+            "cache_index": cache_dir / "index.parquet",
+            "backbone": cache_dir / "backbone.json",
+        }
+    )
+    return Inputs(manifest, table, source, cache_dir, tags)
 
 
 def split_windows(inputs: Inputs, corpus: str, side: str, scenario_ids: list[str] | None = None) -> WindowSet:
-    """The cached windows of manifest corpora[corpus][side] (or of the given scenarios)."""
+    """The cached windows of manifest corpora[corpus][side] (or of the given scenarios), with targets;
+    windows the cache lacks (see the embed report) are left out."""
     if scenario_ids is None:
         try:
             scenario_ids = inputs.manifest["corpora"][corpus][side]
         except KeyError:
-            raise StageError(f"{MANIFEST} has no split {corpus}.{side}: re-run the split stage (dvc repro split)") \
-                from None
-    windows = inputs.windows.of_scenarios(scenario_ids)
+            raise StageError(
+                f"{MANIFEST} has no split {corpus}.{side}: re-run the split stage (dvc repro split)"
+            ) from None
+    windows = inputs.table.select(scenario_ids, window_filter=inputs.cache.__contains__)
     if len(windows) == 0:
-        raise StageError(f"no cached windows for {corpus}.{side} ({len(scenario_ids)} scenarios): check the "
-                         "ingest report and re-run the embed stage (dvc repro embed)")
+        raise StageError(
+            f"no cached windows for {corpus}.{side} ({len(scenario_ids)} scenarios): check the "
+            "ingest report and re-run the embed stage (dvc repro embed)"
+        )
     return windows
 
 
@@ -99,7 +110,9 @@ def new_expert(cfg: ExpertConfig, context_dim: int, seed: int) -> ActionExpert:
         return ActionExpert(cfg, context_dim)
 
 
-def init_from(model_dir: Path, cfg: ExpertConfig, context_dim: int, stage_hint: str) -> tuple[ActionExpert, str]:
+def init_from(
+    model_dir: Path, cfg: ExpertConfig, context_dim: int, stage_hint: str
+) -> tuple[ActionExpert, str]:
     """An expert initialized from a saved model; StageError naming the stage or both shapes."""
     expert = ActionExpert(cfg, context_dim)
     try:
@@ -136,23 +149,54 @@ def train_model(
     out_dir = out_dir or MODELS / name
     work_dir = WORK / name
     shutil.rmtree(out_dir, ignore_errors=True)
-    run_params = {"model": name, "stage": stage, "init": init.split(":")[0], "profile": params.profile,
-                  "expert": asdict(params.expert), "train": asdict(train_cfg), "n_train_windows": len(train),
-                  "n_val_windows": len(val), "n_train_scenarios": len(set(train.scenario_ids)),
-                  "n_params": expert.n_params(), "context_tokens": inputs.cache.n_tokens,
-                  "context_dim": inputs.cache.dim, "backbone": inputs.cache_dir.name}
+    run_params = {
+        "model": name,
+        "stage": stage,
+        "init": init.split(":")[0],
+        "profile": params.profile,
+        "expert": asdict(params.expert),
+        "train": asdict(train_cfg),
+        "n_train_windows": len(train),
+        "n_val_windows": len(val),
+        "n_train_scenarios": len(set(train.scenario_ids)),
+        "n_params": expert.n_params(),
+        "context_tokens": inputs.cache.n_tokens,
+        "context_dim": inputs.cache.dim,
+        "backbone": inputs.cache_dir.name,
+    }
     tags = {"stage": stage, "model": name, **git_commit(), **inputs.data_tags}
-    run = tracker.start_run(name, params=run_params, tags=tags, parent_run_id=parent_run_id) if tracker else None
+    run = (
+        tracker.start_run(name, params=run_params, tags=tags, parent_run_id=parent_run_id)
+        if tracker
+        else None
+    )
     val = val.spread(train_cfg.val_max_windows)
     start = time.perf_counter()
     try:
-        result = train_expert(expert, train, val, inputs.cache, train_cfg, out_dir, work_dir=work_dir, init=init,
-                              fingerprint_extra=inputs.data_tags, meta={"model": name, "backbone": inputs.cache_dir.name},
-                              log=run, progress=progress, desc=name)
+        result = train_expert(
+            expert,
+            train,
+            val,
+            inputs.cache,
+            train_cfg,
+            out_dir,
+            work_dir=work_dir,
+            init=init,
+            fingerprint_extra=inputs.data_tags,
+            meta={"model": name, "backbone": inputs.cache_dir.name},
+            log=run,
+            progress=progress,
+            desc=name,
+        )
         extra = {}
         for key, windows in (extra_val or {}).items():
-            extra[key] = validate(expert, windows.spread(train_cfg.val_max_windows), inputs.cache,
-                                  train_cfg.val_seed, train_cfg.val_samples)
+            extra[key] = validate(
+                expert,
+                windows.spread(train_cfg.val_max_windows),
+                inputs.cache,
+                train_cfg.val_seed,
+                train_cfg.val_samples,
+            )
             if run:
                 run.log_metrics({f"{key}/{k}": v for k, v in extra[key].items()}, result.best_step)
     except NonFiniteLossError as e:
@@ -189,12 +233,16 @@ def train_model(
     }
     write_json(out_dir / METRICS_FILE, summary)
     if run:
-        run.log_metrics({"best_step": result.best_step, "wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"]},
-                        train_cfg.steps)
+        run.log_metrics(
+            {"best_step": result.best_step, "wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"]},
+            train_cfg.steps,
+        )
         run.log_artifacts(out_dir, "model")
         run.end("FINISHED")
     shutil.rmtree(work_dir, ignore_errors=True)
-    print(f"{name}: val {VAL_METRIC} {result.history[0][VAL_METRIC]:.3f} m at init -> "
-          f"{result.best_val[VAL_METRIC]:.3f} m (best step {result.best_step}/{train_cfg.steps}); "
-          f"{wall:.1f} s, {summary['steps_per_s']} steps/s")
+    print(
+        f"{name}: val {VAL_METRIC} {result.history[0][VAL_METRIC]:.3f} m at init -> "
+        f"{result.best_val[VAL_METRIC]:.3f} m (best step {result.best_step}/{train_cfg.steps}); "
+        f"{wall:.1f} s, {summary['steps_per_s']} steps/s"
+    )
     return summary

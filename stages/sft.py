@@ -36,13 +36,24 @@ def main() -> None:
     truck_val = split_windows(inputs, TRUCK_VAL, "val")
     summaries = {}
     for name, (corpus, init) in RUNS.items():
-        hint = "the base stage (dvc repro base)" if init == "base" else f"{init} (the sft stage trains it first)"
+        hint = (
+            "the base stage (dvc repro base)" if init == "base" else f"{init} (the sft stage trains it first)"
+        )
         expert, init_id = init_from(MODELS / init, p.expert, inputs.cache.dim, hint)
         extra = {"truck_val": truck_val} if corpus != TRUCK_VAL else {}
         summaries[name] = train_model(
-            name, stage="sft", params=p, train_cfg=cfg, expert=expert, init=init_id,
-            train=split_windows(inputs, corpus, "train"), val=split_windows(inputs, corpus, "val"),
-            inputs=inputs, tracker=tracker, extra_val=extra)
+            name,
+            stage="sft",
+            params=p,
+            train_cfg=cfg,
+            expert=expert,
+            init=init_id,
+            train=split_windows(inputs, corpus, "train"),
+            val=split_windows(inputs, corpus, "val"),
+            inputs=inputs,
+            tracker=tracker,
+            extra_val=extra,
+        )
     for name, s in summaries.items():
         truck = s.get("truck_val", s["val"])[VAL_METRIC]
         print(f"{name}: truck val {VAL_METRIC} {truck:.3f} m, {s['wall_s']} s")

@@ -28,8 +28,16 @@ DB_FILE = "mlflow.db"
 ARTIFACT_DIR = "mlruns"
 _FLUSH_EVERY = 500  # buffered metric values per log_batch call (MLflow allows 1000)
 
-__all__ = ["TrackedRun", "Tracker", "data_hashes", "experiment_name", "flatten", "git_commit",
-           "metric_name", "tracking_uri"]
+__all__ = [
+    "TrackedRun",
+    "Tracker",
+    "data_hashes",
+    "experiment_name",
+    "flatten",
+    "git_commit",
+    "metric_name",
+    "tracking_uri",
+]
 
 
 def tracking_uri(root: str | Path | None = None) -> str:
@@ -66,10 +74,17 @@ def git_commit(root: str | Path | None = None) -> dict[str, str]:
     """{"git.commit": sha or "unknown", "git.dirty": "true"/"false"/"unknown"}."""
     cwd = Path(root) if root is not None else Path.cwd()
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
-                             check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return {"git.commit": "unknown", "git.dirty": "unknown"}
     return {"git.commit": sha, "git.dirty": "true" if dirty else "false"}
@@ -92,7 +107,9 @@ def _md5_path(path: Path) -> str:
 def data_hashes(inputs: Mapping[str, str | Path]) -> dict[str, str]:
     """{"data.<name>_md5": md5 per input file/dir, "data.hash": md5 of them all} for run tags."""
     tags = {f"data.{name}_md5": _md5_path(Path(p)) for name, p in sorted(inputs.items())}
-    tags["data.hash"] = hashlib.md5("".join(f"{k}={v};" for k, v in sorted(tags.items())).encode()).hexdigest()
+    tags["data.hash"] = hashlib.md5(
+        "".join(f"{k}={v};" for k, v in sorted(tags.items())).encode()
+    ).hexdigest()
     return tags
 
 
@@ -109,7 +126,7 @@ class TrackedRun:
 
         items = [Param(k, v[:6000]) for k, v in flatten(params).items()]
         for i in range(0, len(items), 100):
-            self.client.log_batch(self.run_id, params=items[i:i + 100])
+            self.client.log_batch(self.run_id, params=items[i : i + 100])
 
     def set_tags(self, tags: Mapping[str, str]) -> None:
         from mlflow.entities import RunTag
@@ -163,7 +180,7 @@ class Tracker:
     def _artifact_location(self) -> str | None:
         if not self.uri.startswith("sqlite:///"):
             return None
-        db = Path(self.uri[len("sqlite:///"):])
+        db = Path(self.uri[len("sqlite:///") :])
         return (db.parent / ARTIFACT_DIR).resolve().as_uri()
 
     def _experiment(self) -> str:
@@ -173,15 +190,23 @@ class Tracker:
         if found is not None:
             return found.experiment_id
         try:
-            return self.client.create_experiment(self.experiment_name, artifact_location=self._artifact_location())
+            return self.client.create_experiment(
+                self.experiment_name, artifact_location=self._artifact_location()
+            )
         except MlflowException:  # created concurrently by a parallel stage
             found = self.client.get_experiment_by_name(self.experiment_name)
             if found is None:
                 raise
             return found.experiment_id
 
-    def start_run(self, name: str, *, params: Mapping[str, Any] | None = None,
-                  tags: Mapping[str, str] | None = None, parent_run_id: str | None = None) -> TrackedRun:
+    def start_run(
+        self,
+        name: str,
+        *,
+        params: Mapping[str, Any] | None = None,
+        tags: Mapping[str, str] | None = None,
+        parent_run_id: str | None = None,
+    ) -> TrackedRun:
         all_tags = dict(tags or {})
         if parent_run_id:
             all_tags["mlflow.parentRunId"] = parent_run_id

@@ -1,9 +1,13 @@
 """The frozen backbone: real pretrained weights, frozen, deterministic, and the documented token layout."""
 
+import re
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from truckvla.actions import estimate_v0
 from truckvla.backbones import (
@@ -11,6 +15,7 @@ from truckvla.backbones import (
     N_HISTORY,
     N_IMAGES,
     ImageError,
+    base,
     build_backbone,
     decode_image,
     forward_calls,
@@ -26,15 +31,26 @@ from truckvla.backbones.efficientnet_lite import (
     load_lite0,
     orthogonal_projection,
     weights_digest,
+    weights_path,
 )
-from truckvla.config import EmbedConfig
+from truckvla.config import EmbedConfig, ParamsError, params_from_dict
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 from truckvla.world.types import CAMERAS
 
+REPO = Path(__file__).resolve().parents[1]
 CFG = EmbedConfig(backbone="efficientnet_lite0", grid=2, dim=128, seed=0, input_height=96, input_width=128,
                   batch_windows=4, shard_windows=8, workers=1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The stage encodes on one thread per process; so do these tests (and they stay quick on a busy box)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -155,6 +171,19 @@ def test_the_backbone_id_is_name_plus_config_hash(backbone):
     assert EfficientNetLite0(**_kwargs(grid=1)).n_tokens == 32
     d = backbone.describe()
     assert d["backbone_id"] == backbone.backbone_id and d["config"]["weights_sha256"] == weights_digest()
+    assert weights_digest().startswith(weights_path().stem.rsplit("-", 1)[1])  # the file's own sha256 tag
+
+
+def test_a_change_to_the_history_map_or_v0_estimate_changes_the_id(backbone, monkeypatch):
+    before = backbone.backbone_id
+    monkeypatch.setattr(base, "estimate_v0", lambda h: torch.zeros(h.shape[:-2], dtype=h.dtype))
+    base.history_map_digest.cache_clear()
+    try:
+        assert EfficientNetLite0(**_kwargs()).backbone_id != before
+    finally:
+        monkeypatch.undo()
+        base.history_map_digest.cache_clear()
+    assert EfficientNetLite0(**_kwargs()).backbone_id == before
 
 
 def test_the_projection_is_orthonormal_and_seeded(backbone):
@@ -203,3 +232,17 @@ def test_bad_inputs_are_refused_and_not_counted(backbone, drive_images):
     assert forward_calls() == before
     with pytest.raises(ValueError, match="unknown backbone 'vit'"):
         build_backbone(EmbedConfig(**{**CFG.__dict__, "backbone": "vit"}))
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("dim", 100, "embed.dim: must be a multiple of 32 and >= 64, got 100"),
+    ("grid", 5, "embed.grid: must be in 1..4"),
+    ("shard_windows", 0, "embed.shard_windows: must be > 0"),
+    ("backbone", 3, "embed.backbone: expected str"),
+])
+def test_bad_embed_params_are_refused_with_their_key(key, value, message):
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    assert params_from_dict(raw, profile="default").embed.backbone == "efficientnet_lite0"
+    raw["embed"][key] = value
+    with pytest.raises(ParamsError, match=re.escape(message)):
+        params_from_dict(raw, profile="default")

@@ -39,6 +39,15 @@ CFG = EmbedConfig(backbone="efficientnet_lite0", grid=2, dim=128, seed=0, input_
                   batch_windows=2, shard_windows=4, workers=1)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The stage encodes on one thread per process; so do these tests (and they stay quick on a busy box)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def ingested(tmp_path_factory):
     """data/windows of two real 10 s logs (3 windows each), as the ingest stage writes it."""

@@ -23,6 +23,15 @@ CFG = ExpertConfig(d_model=32, n_layers=2, n_heads=4, ffn_mult=2, n_fourier=4, s
 C, M = 24, 12
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one thread is fastest, and robust when the two cores are shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def expert(cfg: ExpertConfig = CFG, context_dim: int = C, seed: int = 0) -> ActionExpert:
     torch.manual_seed(seed)
     return ActionExpert(cfg, context_dim).eval()
@@ -107,7 +116,9 @@ def test_checkpoint_round_trip_is_exact_and_rebuilds_from_its_json_config(tmp_pa
     assert torch.equal(loaded.eval()(x, tau, z).velocity, e(x, tau, z).velocity)
     into = expert(seed=5)
     load_expert(tmp_path, expected=into)
-    assert all(torch.equal(a, b) for a, b in zip(into.state_dict().values(), e.state_dict().values(), strict=True))
+    assert all(
+        torch.equal(a, b) for a, b in zip(into.state_dict().values(), e.state_dict().values(), strict=True)
+    )
 
 
 def test_a_checkpoint_of_another_config_is_refused_naming_both_shapes(tmp_path):
@@ -119,7 +130,9 @@ def test_a_checkpoint_of_another_config_is_refused_naming_both_shapes(tmp_path):
     assert "parameter pos has shape [64, 32] in the checkpoint but [64, 48] in the expert" in message
     assert '"d_model": 32' in message and '"d_model": 48' in message
     other_context = ActionExpert(CFG, 16)
-    with pytest.raises(CheckpointError, match=r"ctx_proj\.0\.weight has shape \[24\] in the checkpoint but \[16\]"):
+    with pytest.raises(
+        CheckpointError, match=r"ctx_proj\.0\.weight has shape \[24\] in the checkpoint but \[16\]"
+    ):
         load_expert(tmp_path, expected=other_context)
     deeper = ActionExpert(ExpertConfig(32, 3, 4, 2, 4, 10), C)
     with pytest.raises(CheckpointError, match=r"blocks\.2\..* missing from the checkpoint"):

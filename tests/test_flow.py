@@ -15,6 +15,15 @@ from truckvla.flow import TAU_MAX, best_of, cfm_loss, euler_sample, interpolate,
 CFG = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one thread is fastest, and robust when the two cores are shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny(seed: int = 0) -> ActionExpert:
     torch.manual_seed(seed)
     return ActionExpert(CFG, 8).eval()
@@ -61,7 +70,10 @@ def test_tau_follows_0999_times_one_minus_beta_15_1_by_default_and_uniform_as_an
         assert abs(float((tau <= t).float().mean()) - expected) < 0.005
     assert abs(float(tau.mean()) - TAU_MAX * 0.4) < 0.003
     uni = sample_tau(200_000, g, "uniform")
-    assert abs(float(uni.mean()) - TAU_MAX / 2) < 0.003 and abs(float((uni <= 0.3).float().mean()) - 0.3 / TAU_MAX) < 0.005
+    assert (
+        abs(float(uni.mean()) - TAU_MAX / 2) < 0.003
+        and abs(float((uni <= 0.3).float().mean()) - 0.3 / TAU_MAX) < 0.005
+    )
     with pytest.raises(ValueError, match="beta' or 'uniform"):
         sample_tau(3, g, "logit")
 
@@ -133,7 +145,9 @@ def test_detached_expert_variant_sends_gradients_through_the_hook_only():
     e = tiny()
     _, z = data(2)
     w = torch.zeros((), requires_grad=True)
-    out = euler_sample(e, z, torch.randn(2, 64, 2), correction=lambda x, v, h, tau, k: w * x, expert_grad=False)
+    out = euler_sample(
+        e, z, torch.randn(2, 64, 2), correction=lambda x, v, h, tau, k: w * x, expert_grad=False
+    )
     out.actions.square().sum().backward()
     assert w.grad is not None and w.grad != 0
     assert all(p.grad is None for p in e.parameters())

@@ -77,7 +77,11 @@ def test_each_model_is_a_safetensors_checkpoint_with_its_config(trained, smoke_w
     root = smoke_workspace
     for name in trained:
         directory = root / "data/models" / name
-        assert sorted(p.name for p in directory.iterdir()) == ["config.json", "metrics.json", "model.safetensors"]
+        assert sorted(p.name for p in directory.iterdir()) == [
+            "config.json",
+            "metrics.json",
+            "model.safetensors",
+        ]
     assert not (root / "data/models/.work/base").exists()  # resumable checkpoints are cleaned up
 
 
@@ -88,7 +92,9 @@ def test_every_model_is_an_mlflow_run_with_params_metrics_tags_and_its_checkpoin
     assert set(runs) == set(trained)
     for name, run in runs.items():
         assert run.info.status == "FINISHED" and run.info.run_id == trained[name]["mlflow_run_id"]
-        assert run.data.params["model"] == name and run.data.params["train.steps"] == str(trained[name]["steps"])
+        assert run.data.params["model"] == name and run.data.params["train.steps"] == str(
+            trained[name]["steps"]
+        )
         assert {"git.commit", "data.hash", "data.splits_md5", "data.cache_index_md5"} <= set(run.data.tags)
         history = client.get_metric_history(run.info.run_id, "train/fm_loss")
         assert len(history) == trained[name]["steps"]
@@ -104,14 +110,20 @@ def test_missing_inputs_name_the_stage_to_run(in_workspace, tmp_path, monkeypatc
     empty.mkdir()
     shutil.copy(root / "params.yaml", empty / "params.yaml")
     monkeypatch.chdir(empty)
-    with pytest.raises(StageError, match=r"windows.parquet not found: run the ingest stage first \(dvc repro ingest\)"):
+    with pytest.raises(
+        StageError, match=r"windows.parquet not found: run the ingest stage first \(dvc repro ingest\)"
+    ):
         stages.base.main()
     (empty / "data/windows").mkdir(parents=True)
     shutil.copy(root / "data/windows/windows.parquet", empty / "data/windows/windows.parquet")
-    with pytest.raises(StageError, match=r"manifest.json not found: run the split stage first \(dvc repro split\)"):
+    with pytest.raises(
+        StageError, match=r"manifest.json not found: run the split stage first \(dvc repro split\)"
+    ):
         stages.sft.main()
     shutil.copytree(root / "data/splits", empty / "data/splits")
-    with pytest.raises(StageError, match=r"context cache not found .*run the embed stage first \(dvc repro embed\)"):
+    with pytest.raises(
+        StageError, match=r"context cache not found .*run the embed stage first \(dvc repro embed\)"
+    ):
         stages.base.main()
 
 
@@ -126,8 +138,9 @@ def test_sft_without_base_names_the_base_stage(in_workspace, tmp_path, monkeypat
         stages.sft.main()
 
 
-def test_a_base_checkpoint_of_another_expert_size_is_refused_naming_both_shapes(in_workspace, trained, tmp_path,
-                                                                                 monkeypatch):
+def test_a_base_checkpoint_of_another_expert_size_is_refused_naming_both_shapes(
+    in_workspace, trained, tmp_path, monkeypatch
+):
     root = in_workspace
     work = tmp_path / "mismatch"
     for sub in ("data/windows", "data/splits", "data/cache", "data/models/base"):
@@ -136,5 +149,7 @@ def test_a_base_checkpoint_of_another_expert_size_is_refused_naming_both_shapes(
     raw["profiles"]["smoke"]["expert"]["d_model"] = 96
     (work / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     monkeypatch.chdir(work)
-    with pytest.raises(StageError, match=r"has shape \[64, 64\] in the checkpoint but \[64, 96\] in the expert"):
+    with pytest.raises(
+        StageError, match=r"has shape \[64, 64\] in the checkpoint but \[64, 96\] in the expert"
+    ):
         stages.sft.main()

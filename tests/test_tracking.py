@@ -7,7 +7,15 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from stages.tracking import Tracker, data_hashes, experiment_name, flatten, git_commit, metric_name, tracking_uri
+from stages.tracking import (
+    Tracker,
+    data_hashes,
+    experiment_name,
+    flatten,
+    git_commit,
+    metric_name,
+    tracking_uri,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,9 +36,14 @@ def test_default_store_is_sqlite_at_an_absolute_path_and_the_env_overrides_it(mo
 def test_names_params_and_hashes():
     assert metric_name("val/ade@6.4s") == "val/ade_6.4s"
     assert flatten({"train": {"lr": 0.001, "steps": 3}, "model": "base"}) == {
-        "train.lr": "0.001", "train.steps": "3", "model": "base"}
+        "train.lr": "0.001",
+        "train.steps": "3",
+        "model": "base",
+    }
     tags = git_commit(REPO)
-    sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    sha = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True
+    ).stdout.strip()
     assert tags["git.commit"] == sha and tags["git.dirty"] in ("true", "false")
 
 
@@ -49,14 +62,19 @@ def test_data_hashes_follow_the_content(tmp_path):
 
 def test_runs_params_metrics_tags_artifacts_and_explicit_parents(mlflow_store, tmp_path):
     tracker = Tracker("smoke", uri=mlflow_store, experiment="test-tracking")
-    db_dir = Path(mlflow_store[len("sqlite:///"):]).parent
-    assert tracker.client.get_experiment(tracker.experiment_id).artifact_location == (db_dir / "mlruns").as_uri()
-    assert Tracker("smoke", uri=mlflow_store, experiment="test-tracking").experiment_id == tracker.experiment_id
+    db_dir = Path(mlflow_store[len("sqlite:///") :]).parent
+    assert (
+        tracker.client.get_experiment(tracker.experiment_id).artifact_location == (db_dir / "mlruns").as_uri()
+    )
+    assert (
+        Tracker("smoke", uri=mlflow_store, experiment="test-tracking").experiment_id == tracker.experiment_id
+    )
     parent = tracker.start_run("sweep", tags={"stage": "sweep"})
     (tmp_path / "ckpt").mkdir()
     (tmp_path / "ckpt" / "model.safetensors").write_bytes(b"weights")
-    with tracker.start_run("member", params={"train": {"lr": 0.001}}, tags={"data.hash": "abc"},
-                           parent_run_id=parent.run_id) as run:
+    with tracker.start_run(
+        "member", params={"train": {"lr": 0.001}}, tags={"data.hash": "abc"}, parent_run_id=parent.run_id
+    ) as run:
         for step in range(1, 701):  # more than one batch of buffered values
             run({"train/fm_loss": 1.0 / step}, step)
         run.log_metrics({"val/ade@6.4s": 2.5}, 700)

@@ -22,10 +22,32 @@ from truckvla.training import (
 )
 
 EXPERT = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
-TRAIN = TrainConfig(steps=40, batch_size=16, lr=3e-3, weight_decay=0.01, warmup_steps=4, min_lr_ratio=0.1,
-                    grad_clip=1.0, tau_schedule="beta", val_every=10, val_max_windows=0, val_samples=1,
-                    checkpoint_every=10,
-                    seed=0, val_seed=1, threads=1)
+TRAIN = TrainConfig(
+    steps=40,
+    batch_size=16,
+    lr=3e-3,
+    weight_decay=0.01,
+    warmup_steps=4,
+    min_lr_ratio=0.1,
+    grad_clip=1.0,
+    tau_schedule="beta",
+    val_every=10,
+    val_max_windows=0,
+    val_samples=1,
+    checkpoint_every=10,
+    seed=0,
+    val_seed=1,
+    threads=1,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one thread is fastest, and robust when the two cores are shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def synthetic(n: int = 96, seed: int = 0):
@@ -39,9 +61,19 @@ def synthetic(n: int = 96, seed: int = 0):
     future = actions_to_trajectory(norm[:, None, :].expand(n, 64, 2).contiguous(), v0)
     t = torch.arange(-15, 1) * 0.1
     history = torch.stack((v0[:, None] * t, torch.zeros(n, 16), torch.zeros(n, 16)), -1)
-    rows = [{"window_id": f"w{i:03d}", "scenario_id": f"s{i // 4:02d}", "corpus": "c", "family": "general",
-             "vehicle": "truck", "t0": 0.0, "history": history[i].flatten().tolist(),
-             "future": future[i].flatten().tolist()} for i in range(n)]
+    rows = [
+        {
+            "window_id": f"w{i:03d}",
+            "scenario_id": f"s{i // 4:02d}",
+            "corpus": "c",
+            "family": "general",
+            "vehicle": "truck",
+            "t0": 0.0,
+            "history": history[i].flatten().tolist(),
+            "future": future[i].flatten().tolist(),
+        }
+        for i in range(n)
+    ]
     windows = window_set_from_rows(rows)
     features = torch.stack((a, k * 100, (v0 - 16) / 8), -1)
     tokens = torch.randn(n, 6, 8, generator=g) * 0.1
@@ -61,7 +93,9 @@ def new_expert(seed: int = 0) -> ActionExpert:
 
 
 def params_equal(a: ActionExpert, b: ActionExpert) -> bool:
-    return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+    return all(
+        torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    )
 
 
 def test_warmup_then_cosine_schedule():
@@ -86,15 +120,26 @@ def test_training_lowers_the_loss_and_the_validation_ade_and_keeps_the_best_chec
     train, val, contexts = task
     e = new_expert()
     logged = []
-    result = train_expert(e, train, val, contexts, TRAIN, tmp_path / "out", progress=False,
-                          log=lambda m, s: logged.append((s, m)))
+    result = train_expert(
+        e,
+        train,
+        val,
+        contexts,
+        TRAIN,
+        tmp_path / "out",
+        progress=False,
+        log=lambda m, s: logged.append((s, m)),
+    )
     losses = result.losses
     assert len(losses) == TRAIN.steps
     assert sum(losses[-10:]) / 10 < 0.5 * sum(losses[:5]) / 5
     ades = [h["ade@6.4s"] for h in result.history]
     assert [h["step"] for h in result.history] == [0, 10, 20, 30, 40]
     assert min(ades[1:]) < 0.5 * ades[0]
-    assert result.best_val["ade@6.4s"] == min(ades) and result.best_step == result.history[ades.index(min(ades))]["step"]
+    assert (
+        result.best_val["ade@6.4s"] == min(ades)
+        and result.best_step == result.history[ades.index(min(ades))]["step"]
+    )
     # the selected weights are in the expert and on disk; their validation reproduces exactly
     assert validate(e, val, contexts, TRAIN.val_seed) == result.best_val
     loaded, meta = load_expert(tmp_path / "out")
@@ -119,13 +164,23 @@ def test_resuming_an_interrupted_run_gives_the_same_final_weights(task, tmp_path
     r_whole = train_expert(whole, train, val, contexts, cfg, tmp_path / "a", progress=False)
 
     part = new_expert()
-    first = train_expert(part, train, val, contexts, cfg, tmp_path / "b", work_dir=tmp_path / "work",
-                         progress=False, stop_after=13)
+    first = train_expert(
+        part,
+        train,
+        val,
+        contexts,
+        cfg,
+        tmp_path / "b",
+        work_dir=tmp_path / "work",
+        progress=False,
+        stop_after=13,
+    )
     assert first.checkpoint is None and len(first.losses) == 13
     assert json.loads((tmp_path / "work" / "last.json").read_text())["step"] == 13
     resumed = new_expert()  # a fresh process: same init, then the checkpoint
-    r_resumed = train_expert(resumed, train, val, contexts, cfg, tmp_path / "b", work_dir=tmp_path / "work",
-                             progress=False)
+    r_resumed = train_expert(
+        resumed, train, val, contexts, cfg, tmp_path / "b", work_dir=tmp_path / "work", progress=False
+    )
     assert r_resumed.resumed_from == 13
     assert params_equal(resumed, whole)
     assert r_resumed.losses == r_whole.losses and r_resumed.history == r_whole.history
@@ -133,8 +188,16 @@ def test_resuming_an_interrupted_run_gives_the_same_final_weights(task, tmp_path
 
     # a leftover checkpoint of another run (here: another seed) is not resumed from
     other = new_expert()
-    r_other = train_expert(other, train, val, contexts, dataclasses.replace(cfg, seed=9), tmp_path / "c",
-                           work_dir=tmp_path / "work", progress=False)
+    r_other = train_expert(
+        other,
+        train,
+        val,
+        contexts,
+        dataclasses.replace(cfg, seed=9),
+        tmp_path / "c",
+        work_dir=tmp_path / "work",
+        progress=False,
+    )
     assert r_other.resumed_from is None
 
 
@@ -143,10 +206,20 @@ def test_a_non_finite_loss_stops_with_step_and_batch_ids_and_keeps_the_last_good
     bad = dataclasses.replace(train, actions=train.actions.clone())
     bad.actions[37, 5, 0] = float("nan")
     cfg = dataclasses.replace(TRAIN, steps=40, checkpoint_every=2)
-    bad_steps = [s for s in range(40) if 37 in batch_indices(s, len(train), cfg.batch_size, cfg.seed).tolist()]
+    bad_steps = [
+        s for s in range(40) if 37 in batch_indices(s, len(train), cfg.batch_size, cfg.seed).tolist()
+    ]
     with pytest.raises(NonFiniteLossError) as info:
-        train_expert(new_expert(), bad, val, contexts, cfg, tmp_path / "out", work_dir=tmp_path / "work",
-                     progress=False)
+        train_expert(
+            new_expert(),
+            bad,
+            val,
+            contexts,
+            cfg,
+            tmp_path / "out",
+            work_dir=tmp_path / "work",
+            progress=False,
+        )
     err = info.value
     assert err.step == bad_steps[0] and "w037" in err.window_ids and len(err.window_ids) == cfg.batch_size
     assert f"step {bad_steps[0]}" in str(err) and "w037" in str(err)
@@ -161,5 +234,21 @@ def test_a_non_finite_loss_stops_with_step_and_batch_ids_and_keeps_the_last_good
 def test_contexts_of_another_width_are_refused(task, tmp_path):
     train, val, _ = task
     wrong = TensorContexts(list(train.window_ids + val.window_ids), torch.zeros(96, 6, 9))
-    with pytest.raises(CheckpointError, match=r"context tokens are \[6, 9\] but the expert projects context width 8"):
+    with pytest.raises(
+        CheckpointError, match=r"context tokens are \[6, 9\] but the expert projects context width 8"
+    ):
         train_expert(new_expert(), train, val, wrong, TRAIN, tmp_path, progress=False)
+
+
+def test_window_sets_select_by_scenario_and_spread_evenly(task):
+    train, _, _ = task  # 20 scenarios x 4 windows
+    picked = train.spread(10)
+    counts = {s: picked.scenario_ids.count(s) for s in set(picked.scenario_ids)}
+    assert len(picked) == 10 and set(counts.values()) == {1}  # one per scenario before any gets a second
+    assert len(train.spread(30)) == 30 and max(train.spread(30).scenario_ids.count(s) for s in counts) == 2
+    assert train.spread(0) is train and train.spread(1000) is train
+    sub = train.of_scenarios(["s01", "s03"])
+    assert sub.window_ids == ("w004", "w005", "w006", "w007", "w012", "w013", "w014", "w015")
+    # targets decode back onto the logged future: x* = T(Y*, v0) and D(x*, v0) ~ Y*
+    err = (actions_to_trajectory(sub.actions, sub.v0)[..., :2] - sub.future[..., :2]).norm(dim=-1)
+    assert float(err.max()) < 0.05

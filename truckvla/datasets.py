@@ -22,7 +22,7 @@ from truckvla.actions import N_FUTURE, N_HISTORY, estimate_v0, trajectory_to_act
 
 COLUMNS = ["window_id", "scenario_id", "corpus", "family", "vehicle", "t0", "history", "future"]
 
-__all__ = ["WindowSet", "load_windows", "window_set_from_rows"]
+__all__ = ["WindowSet", "WindowTable", "load_windows", "read_window_table", "window_set_from_rows"]
 
 
 @dataclass(frozen=True)
@@ -43,9 +43,14 @@ class WindowSet:
         idx = torch.as_tensor(index, dtype=torch.long)
         pick = idx.tolist()
         return WindowSet(
-            tuple(self.window_ids[i] for i in pick), tuple(self.scenario_ids[i] for i in pick),
-            tuple(self.families[i] for i in pick), tuple(self.vehicles[i] for i in pick),
-            self.history[idx], self.future[idx], self.v0[idx], self.actions[idx],
+            tuple(self.window_ids[i] for i in pick),
+            tuple(self.scenario_ids[i] for i in pick),
+            tuple(self.families[i] for i in pick),
+            tuple(self.vehicles[i] for i in pick),
+            self.history[idx],
+            self.future[idx],
+            self.v0[idx],
+            self.actions[idx],
         )
 
     def of_scenarios(self, scenario_ids: Iterable[str]) -> WindowSet:
@@ -76,25 +81,61 @@ def window_set_from_rows(rows: Sequence[dict]) -> WindowSet:
     """Window-table rows (dicts with COLUMNS) -> a WindowSet, with v0 and T computed batched."""
     if not rows:
         empty3 = torch.zeros(0, N_HISTORY, 3)
-        return WindowSet((), (), (), (), empty3, torch.zeros(0, N_FUTURE, 3), torch.zeros(0),
-                         torch.zeros(0, N_FUTURE, 2))
-    history = torch.from_numpy(np.asarray([r["history"] for r in rows], dtype=np.float32)).view(-1, N_HISTORY, 3)
+        return WindowSet(
+            (), (), (), (), empty3, torch.zeros(0, N_FUTURE, 3), torch.zeros(0), torch.zeros(0, N_FUTURE, 2)
+        )
+    history = torch.from_numpy(np.asarray([r["history"] for r in rows], dtype=np.float32)).view(
+        -1, N_HISTORY, 3
+    )
     future = torch.from_numpy(np.asarray([r["future"] for r in rows], dtype=np.float32)).view(-1, N_FUTURE, 3)
     v0 = estimate_v0(history.double())
     actions = trajectory_to_actions(future.double(), v0).float()
     return WindowSet(
-        tuple(r["window_id"] for r in rows), tuple(r["scenario_id"] for r in rows),
-        tuple(r["family"] for r in rows), tuple(r["vehicle"] for r in rows),
-        history, future, v0.float(), actions,
+        tuple(r["window_id"] for r in rows),
+        tuple(r["scenario_id"] for r in rows),
+        tuple(r["family"] for r in rows),
+        tuple(r["vehicle"] for r in rows),
+        history,
+        future,
+        v0.float(),
+        actions,
     )
+
+
+class WindowTable:
+    """The window table's rows, indexed by scenario; WindowSets (with T) are built only for what is
+    selected, so a small training subset does not pay for the whole table."""
+
+    def __init__(self, rows: Sequence[dict]):
+        self.rows = sorted(rows, key=lambda r: r["window_id"])
+        self._by_scenario: dict[str, list[int]] = {}
+        for i, r in enumerate(self.rows):
+            self._by_scenario.setdefault(r["scenario_id"], []).append(i)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def window_ids(self) -> list[str]:
+        return [r["window_id"] for r in self.rows]
+
+    def select(self, scenario_ids: Iterable[str], window_filter=None) -> WindowSet:
+        """The windows of these scenarios (those passing `window_filter(window_id)` if given), sorted by
+        window id."""
+        idx = sorted(i for s in set(scenario_ids) for i in self._by_scenario.get(s, ()))
+        rows = [
+            self.rows[i] for i in idx if window_filter is None or window_filter(self.rows[i]["window_id"])
+        ]
+        return window_set_from_rows(rows)
+
+
+def read_window_table(path: str | Path) -> WindowTable:
+    return WindowTable(pq.read_table(path, columns=COLUMNS).to_pylist())
 
 
 def load_windows(path: str | Path, scenario_ids: Iterable[str] | None = None) -> WindowSet:
     """Read the window table (optionally only some scenarios), sorted by window id."""
-    table = pq.read_table(path, columns=COLUMNS)
-    rows = table.to_pylist()
-    if scenario_ids is not None:
-        keep = set(scenario_ids)
-        rows = [r for r in rows if r["scenario_id"] in keep]
-    rows.sort(key=lambda r: r["window_id"])
-    return window_set_from_rows(rows)
+    table = read_window_table(path)
+    if scenario_ids is None:
+        return window_set_from_rows(table.rows)
+    return table.select(scenario_ids)

@@ -24,7 +24,7 @@ Architecture (like Alpamayo's action expert, scaled to a CPU)
 * trainable context projection: LayerNorm -> Linear(C -> d) -> LayerNorm over the cached tokens
   (the frozen backbone has no trainable weights; this is where the expert adapts to it);
 * ``n_layers`` pre-norm blocks: self-attention over the 64 action tokens, cross-attention to the
-  projected context, a GELU MLP of width ``ffn_mult * d``; each block's cross-attention keys/values
+  projected context, a SiLU MLP of width ``ffn_mult * d``; each block's cross-attention keys/values
   are computed once per context (:class:`ContextMemory`), not once per Euler step;
 * final LayerNorm (its output is ``h``) and an out-projection to 2 per waypoint.
 """
@@ -49,8 +49,19 @@ from truckvla.config import ExpertConfig
 
 ACTION_DIM = 2
 
-__all__ = ["ACTION_DIM", "ActionExpert", "CheckpointError", "ContextMemory", "ExpertOutput", "fourier_features",
-           "load_expert", "read_checkpoint", "save_expert", "check_state_fits", "state_fingerprint"]
+__all__ = [
+    "ACTION_DIM",
+    "ActionExpert",
+    "CheckpointError",
+    "ContextMemory",
+    "ExpertOutput",
+    "fourier_features",
+    "load_expert",
+    "read_checkpoint",
+    "save_expert",
+    "check_state_fits",
+    "state_fingerprint",
+]
 
 
 class ContextMemory(NamedTuple):
@@ -78,15 +89,18 @@ class _Block(nn.Module):
     def __init__(self, d: int, n_heads: int, ffn_mult: int):
         super().__init__()
         self.n_heads = n_heads
+        # No biases inside the blocks (LayerNorm supplies the offsets): fewer reductions per step.
         self.norm_self = nn.LayerNorm(d)
-        self.qkv = nn.Linear(d, 3 * d)
-        self.out_self = nn.Linear(d, d)
+        self.qkv = nn.Linear(d, 3 * d, bias=False)
+        self.out_self = nn.Linear(d, d, bias=False)
         self.norm_cross = nn.LayerNorm(d)
-        self.q_cross = nn.Linear(d, d)
-        self.kv_cross = nn.Linear(d, 2 * d)
-        self.out_cross = nn.Linear(d, d)
+        self.q_cross = nn.Linear(d, d, bias=False)
+        self.kv_cross = nn.Linear(d, 2 * d, bias=False)
+        self.out_cross = nn.Linear(d, d, bias=False)
         self.norm_mlp = nn.LayerNorm(d)
-        self.mlp = nn.Sequential(nn.Linear(d, ffn_mult * d), nn.GELU(approximate="tanh"), nn.Linear(ffn_mult * d, d))
+        self.mlp = nn.Sequential(
+            nn.Linear(d, ffn_mult * d, bias=False), nn.SiLU(), nn.Linear(ffn_mult * d, d, bias=False)
+        )
 
     def _heads(self, t: Tensor) -> Tensor:  # [B, L, d] -> [B, H, L, hd]
         b, n, d = t.shape
@@ -167,8 +181,9 @@ class ActionExpert(nn.Module):
         m = self.ctx_proj(context)
         return ContextMemory(tuple(block.memory(m) for block in self.blocks))
 
-    def forward(self, x: Tensor, tau: Tensor | float, context: Tensor | ContextMemory,
-                return_hidden: bool = False) -> ExpertOutput:
+    def forward(
+        self, x: Tensor, tau: Tensor | float, context: Tensor | ContextMemory, return_hidden: bool = False
+    ) -> ExpertOutput:
         if x.dim() != 3 or x.shape[1:] != (self.horizon, ACTION_DIM):
             raise ValueError(f"x must be [N, {self.horizon}, {ACTION_DIM}], got {tuple(x.shape)}")
         memory = context if isinstance(context, ContextMemory) else self.encode_context(context)
@@ -213,8 +228,12 @@ def state_fingerprint(state: dict[str, Tensor]) -> str:
     return h.hexdigest()
 
 
-def save_expert(directory: str | Path, expert: ActionExpert, meta: dict | None = None,
-                state: dict[str, Tensor] | None = None) -> Path:
+def save_expert(
+    directory: str | Path,
+    expert: ActionExpert,
+    meta: dict | None = None,
+    state: dict[str, Tensor] | None = None,
+) -> Path:
     """Write ``model.safetensors`` (the given state, default the expert's) and ``config.json``
     ({"spec": expert.spec(), **meta}) into `directory`. Returns the weights path."""
     directory = Path(directory)
@@ -255,26 +274,36 @@ def check_state_fits(expert: ActionExpert, state: dict[str, Tensor], spec: dict 
     shapes. The message names the first mismatching tensor with both shapes and both configs."""
     own = expert.state_dict()
     mine = expert.spec()
-    config_note = "" if spec is None or spec == mine else (
-        f" (checkpoint config {json.dumps(spec, sort_keys=True)}; expert config {json.dumps(mine, sort_keys=True)})")
+    config_note = ""
+    if spec is not None and spec != mine:
+        config_note = (
+            f" (checkpoint config {json.dumps(spec, sort_keys=True)}; "
+            f"expert config {json.dumps(mine, sort_keys=True)})"
+        )
     for name, tensor in own.items():
         if name not in state:
-            raise CheckpointError(f"{source}: parameter {name} (shape {list(tensor.shape)} in the expert) is "
-                                  f"missing from the checkpoint{config_note}")
+            raise CheckpointError(
+                f"{source}: parameter {name} (shape {list(tensor.shape)} in the expert) is "
+                f"missing from the checkpoint{config_note}"
+            )
         if tuple(state[name].shape) != tuple(tensor.shape):
             raise CheckpointError(
                 f"{source}: parameter {name} has shape {list(state[name].shape)} in the checkpoint but "
-                f"{list(tensor.shape)} in the expert{config_note}")
+                f"{list(tensor.shape)} in the expert{config_note}"
+            )
     extra = sorted(set(state) - set(own))
     if extra:
-        raise CheckpointError(f"{source}: unexpected parameter {extra[0]} (shape {list(state[extra[0]].shape)}) "
-                              f"in the checkpoint; the expert has no such tensor{config_note}")
+        raise CheckpointError(
+            f"{source}: unexpected parameter {extra[0]} (shape {list(state[extra[0]].shape)}) "
+            f"in the checkpoint; the expert has no such tensor{config_note}"
+        )
     if spec is not None and spec != mine:
         raise CheckpointError(f"{source}: the checkpoint's config does not match the expert's{config_note}")
 
 
-def load_expert(directory: str | Path, *, expected: ActionExpert | None = None,
-                stage_hint: str | None = None) -> tuple[ActionExpert, dict]:
+def load_expert(
+    directory: str | Path, *, expected: ActionExpert | None = None, stage_hint: str | None = None
+) -> tuple[ActionExpert, dict]:
     """Rebuild a saved expert (from its config.json) and load its weights; returns (expert, config).
 
     With `expected`, the checkpoint must fit that expert's config and shapes (CheckpointError naming

@@ -29,12 +29,24 @@ TAU_MAX = 0.999
 TauSchedule = Literal["beta", "uniform"]
 Correction = Callable[[Tensor, Tensor, Tensor, Tensor, int], Tensor]
 
-__all__ = ["TAU_MAX", "SampleResult", "best_of", "cfm_loss", "euler_sample", "interpolate", "sample_tau",
-           "tau_grid"]
+__all__ = [
+    "TAU_MAX",
+    "SampleResult",
+    "best_of",
+    "cfm_loss",
+    "euler_sample",
+    "interpolate",
+    "sample_tau",
+    "tau_grid",
+]
 
 
-def sample_tau(n: int, generator: torch.Generator | None = None, schedule: TauSchedule = "beta",
-               device: torch.device | str = "cpu") -> Tensor:
+def sample_tau(
+    n: int,
+    generator: torch.Generator | None = None,
+    schedule: TauSchedule = "beta",
+    device: torch.device | str = "cpu",
+) -> Tensor:
     """n training flow times: 0.999 (1 - u), u ~ Beta(1.5, 1) (inverse CDF u = U^(2/3)) or U(0, 1)."""
     uni = torch.rand(n, generator=generator, device=device)
     if schedule == "beta":
@@ -52,9 +64,16 @@ def interpolate(x_star: Tensor, eps: Tensor, tau: Tensor) -> tuple[Tensor, Tenso
     return t * x_star + (1.0 - t) * eps, x_star - eps
 
 
-def cfm_loss(expert: ActionExpert, x_star: Tensor, context: Tensor | ContextMemory, *,
-             eps: Tensor | None = None, tau: Tensor | None = None, generator: torch.Generator | None = None,
-             schedule: TauSchedule = "beta") -> Tensor:
+def cfm_loss(
+    expert: ActionExpert,
+    x_star: Tensor,
+    context: Tensor | ContextMemory,
+    *,
+    eps: Tensor | None = None,
+    tau: Tensor | None = None,
+    generator: torch.Generator | None = None,
+    schedule: TauSchedule = "beta",
+) -> Tensor:
     """The conditional flow-matching MSE. Noise and flow time are drawn from `generator` unless given."""
     n = x_star.shape[0]
     if eps is None:
@@ -84,9 +103,16 @@ class SampleResult(NamedTuple):
     taus: Tensor  # [K + 1] the grid
 
 
-def euler_sample(expert: ActionExpert, context: Tensor | ContextMemory, noise: Tensor, *,
-                 steps: int | None = None, correction: Correction | None = None, return_all: bool = False,
-                 expert_grad: bool = True) -> SampleResult:
+def euler_sample(
+    expert: ActionExpert,
+    context: Tensor | ContextMemory,
+    noise: Tensor,
+    *,
+    steps: int | None = None,
+    correction: Correction | None = None,
+    return_all: bool = False,
+    expert_grad: bool = True,
+) -> SampleResult:
     """Integrate the expert's flow from `noise` x_0 [N, 64, 2] over tau in [0, 1] with K Euler steps.
 
     `context` is [B, M, C] tokens or a ContextMemory with N a multiple of B (candidates of a window
@@ -124,12 +150,19 @@ def euler_sample(expert: ActionExpert, context: Tensor | ContextMemory, noise: T
             hs.append(out.hidden)
     if not return_all:
         return SampleResult(x, None, None, None, None, taus)
-    return SampleResult(x, torch.stack(xs), torch.stack(vs), torch.stack(hs),
-                        torch.stack(dvs) if dvs else None, taus)
+    return SampleResult(
+        x, torch.stack(xs), torch.stack(vs), torch.stack(hs), torch.stack(dvs) if dvs else None, taus
+    )
 
 
-def best_of(expert: ActionExpert, context: Tensor | ContextMemory, noise: Tensor, *,
-            steps: int | None = None, correction: Correction | None = None) -> Tensor:
+def best_of(
+    expert: ActionExpert,
+    context: Tensor | ContextMemory,
+    noise: Tensor,
+    *,
+    steps: int | None = None,
+    correction: Correction | None = None,
+) -> Tensor:
     """Candidate actions [B, G, 64, 2] from noise [B, G, 64, 2], all B*G rollouts in one batch.
 
     The context of each window is shared by its G candidates inside the expert's cross-attention
@@ -138,6 +171,7 @@ def best_of(expert: ActionExpert, context: Tensor | ContextMemory, noise: Tensor
     if noise.dim() != 4:
         raise ValueError(f"noise must be [B, G, 64, 2], got {tuple(noise.shape)}")
     b, g = noise.shape[:2]
-    out = euler_sample(expert, context, noise.reshape(b * g, *noise.shape[2:]), steps=steps,
-                       correction=correction)
+    out = euler_sample(
+        expert, context, noise.reshape(b * g, *noise.shape[2:]), steps=steps, correction=correction
+    )
     return out.actions.view(b, g, *noise.shape[2:])

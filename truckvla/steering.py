@@ -67,11 +67,10 @@ CONFIG_FILE = "config.json"
 
 __all__ = [
     "ARCHS", "KINDS", "PARITY_TOLERANCE", "FinalActionResidual", "FlowVelocitySteering", "ImitationWeights",
-    "SteeringHook", "SteeringSpec", "bridge_loss", "bridge_target", "build_steering", "correction_penalty",
-    "count_params",
-    "difficulty_reference", "difficulty_weight", "far_sample", "fvs_sample", "load_steering",
-    "no_regression_loss", "n_trainable", "remaining_time", "residual_target", "save_steering",
-    "steering_objective", "steering_specs", "trajectory_error",
+    "SteeredRollout", "SteeringHook", "SteeringSpec", "bridge_loss", "bridge_target", "build_steering",
+    "correction_penalty", "count_params", "difficulty_reference", "difficulty_weight", "far_sample",
+    "fvs_sample", "load_steering", "no_regression_loss", "n_trainable", "remaining_time", "residual_target",
+    "save_steering", "steering_objective", "steering_specs", "trajectory_error",
 ]
 
 

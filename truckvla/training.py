@@ -54,8 +54,18 @@ VAL_METRIC = "ade@6.4s"
 
 MetricSink = Callable[[dict[str, float], int], None]
 
-__all__ = ["ContextSource", "NonFiniteLossError", "TensorContexts", "TrainResult", "lr_factor",
-           "batch_indices", "step_generator", "validate", "train_expert", "VAL_METRIC"]
+__all__ = [
+    "ContextSource",
+    "NonFiniteLossError",
+    "TensorContexts",
+    "TrainResult",
+    "lr_factor",
+    "batch_indices",
+    "step_generator",
+    "validate",
+    "train_expert",
+    "VAL_METRIC",
+]
 
 
 class ContextSource(Protocol):
@@ -109,7 +119,9 @@ class NonFiniteLossError(RuntimeError):
     def __init__(self, step: int, window_ids: Sequence[str], what: str, checkpoint: Path | None):
         self.step, self.window_ids, self.checkpoint = step, list(window_ids), checkpoint
         kept = f"; last good checkpoint (state before step {step}): {checkpoint}" if checkpoint else ""
-        super().__init__(f"non-finite {what} at step {step}; batch windows: {', '.join(self.window_ids)}{kept}")
+        super().__init__(
+            f"non-finite {what} at step {step}; batch windows: {', '.join(self.window_ids)}{kept}"
+        )
 
 
 @dataclass
@@ -188,7 +200,9 @@ class _Contexts:
         nbytes = len(self.window_ids) * source.n_tokens * source.dim * 4
         self.tokens: Tensor | None = None
         if nbytes <= PRELOAD_MAX_BYTES:
-            parts = [source.get(self.window_ids[i:i + chunk]) for i in range(0, len(self.window_ids), chunk)]
+            parts = [
+                source.get(self.window_ids[i : i + chunk]) for i in range(0, len(self.window_ids), chunk)
+            ]
             self.tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
 
     def __getitem__(self, rows: Tensor) -> Tensor:
@@ -205,8 +219,14 @@ def _val_noise(n: int, samples: int, horizon: int, seed: int) -> Tensor:
 
 
 @torch.no_grad()
-def validate(expert: ActionExpert, windows: WindowSet, contexts: ContextSource | _Contexts, seed: int,
-             samples: int = 1, steps: int | None = None) -> dict[str, float]:
+def validate(
+    expert: ActionExpert,
+    windows: WindowSet,
+    contexts: ContextSource | _Contexts,
+    seed: int,
+    samples: int = 1,
+    steps: int | None = None,
+) -> dict[str, float]:
     """Seeded-noise validation: ADE@6.4s / FDE@6.4s (scenario-equal means, metres) of `samples` Euler
     rollouts per window (noise drawn with `seed` in window order, errors averaged over the draws;
     all draws of a window share its context in one batch), and the FM loss at seeded (eps, tau).
@@ -250,22 +270,37 @@ def _optimizer(expert: ActionExpert, cfg: TrainConfig) -> torch.optim.AdamW:
     decay = [p for p in expert.parameters() if p.dim() >= 2]
     no_decay = [p for p in expert.parameters() if p.dim() < 2]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
+    try:  # the fused kernel is several times cheaper than the per-tensor loop on CPU
+        return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
 
 
-def _fingerprint(expert: ActionExpert, cfg: TrainConfig, train: WindowSet, val: WindowSet, init: str,
-                 extra: dict | None) -> str:
+def _fingerprint(
+    expert: ActionExpert, cfg: TrainConfig, train: WindowSet, val: WindowSet, init: str, extra: dict | None
+) -> str:
     h = hashlib.md5()
-    payload = {"spec": expert.spec(), "train": asdict(cfg), "init": init, "extra": extra or {},
-               "train_windows": list(train.window_ids), "val_windows": list(val.window_ids)}
+    payload = {
+        "spec": expert.spec(),
+        "train": asdict(cfg),
+        "init": init,
+        "extra": extra or {},
+        "train_windows": list(train.window_ids),
+        "val_windows": list(val.window_ids),
+    }
     h.update(json.dumps(payload, sort_keys=True).encode())
     for t in (train.actions, val.actions, train.v0, val.v0):
         h.update(t.contiguous().numpy().tobytes())
     return h.hexdigest()
 
 
-def _save_last(work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer, best_state: dict[str, Tensor],
-               meta: dict) -> Path:
+def _save_last(
+    work_dir: Path,
+    expert: ActionExpert,
+    opt: torch.optim.Optimizer,
+    best_state: dict[str, Tensor],
+    meta: dict,
+) -> Path:
     work_dir.mkdir(parents=True, exist_ok=True)
     tensors = {f"model/{k}": v.detach().clone() for k, v in expert.state_dict().items()}
     tensors.update({f"best/{k}": v for k, v in best_state.items()})
@@ -283,8 +318,9 @@ def _save_last(work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer,
     return weights
 
 
-def _load_last(work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer,
-               fingerprint: str) -> tuple[dict, dict[str, Tensor]] | None:
+def _load_last(
+    work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer, fingerprint: str
+) -> tuple[dict, dict[str, Tensor]] | None:
     weights, meta_path = work_dir / f"{LAST}.safetensors", work_dir / f"{LAST}.json"
     if not (weights.is_file() and meta_path.is_file()):
         return None
@@ -293,8 +329,8 @@ def _load_last(work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer,
         print(f"note: {weights} belongs to another run (config, data or init differ); starting fresh")
         return None
     tensors = load_file(str(weights))
-    model = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
-    best = {k[len("best/"):]: v for k, v in tensors.items() if k.startswith("best/")}
+    model = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
+    best = {k[len("best/") :]: v for k, v in tensors.items() if k.startswith("best/")}
     check_state_fits(expert, model, meta.get("spec"), str(weights))
     expert.load_state_dict(model)
     state: dict[int, dict[str, Tensor]] = {}
@@ -342,18 +378,48 @@ def train_expert(
     threads_before = torch.get_num_threads()
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     try:
-        return _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerprint_extra, meta or {},
-                      log, progress, desc, stop_after)
+        return _train(
+            expert,
+            train,
+            val,
+            contexts,
+            cfg,
+            out_dir,
+            work_dir,
+            init,
+            fingerprint_extra,
+            meta or {},
+            log,
+            progress,
+            desc,
+            stop_after,
+        )
     finally:
         torch.set_num_threads(threads_before)
 
 
-def _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerprint_extra, meta, log, progress,
-           desc, stop_after) -> TrainResult:
+def _train(
+    expert,
+    train,
+    val,
+    contexts,
+    cfg,
+    out_dir,
+    work_dir,
+    init,
+    fingerprint_extra,
+    meta,
+    log,
+    progress,
+    desc,
+    stop_after,
+) -> TrainResult:
     t_call = time.perf_counter()
     if contexts.n_tokens <= 0 or contexts.dim != expert.context_dim:
-        raise CheckpointError(f"context tokens are [{contexts.n_tokens}, {contexts.dim}] but the expert "
-                              f"projects context width {expert.context_dim}")
+        raise CheckpointError(
+            f"context tokens are [{contexts.n_tokens}, {contexts.dim}] but the expert "
+            f"projects context width {expert.context_dim}"
+        )
     init_fp = state_fingerprint(expert.state_dict())
     fingerprint = _fingerprint(expert, cfg, train, val, f"{init}:{init_fp}", fingerprint_extra)
     opt = _optimizer(expert, cfg)
@@ -377,14 +443,29 @@ def _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerpri
             log({f"val/{k}": v for k, v in first.items()}, 0)
 
     def snapshot(step: int) -> dict:
-        return {"fingerprint": fingerprint, "spec": expert.spec(), "step": step, "losses": losses,
-                "history": history, "best_step": best_step, "best_val": best_val}
+        return {
+            "fingerprint": fingerprint,
+            "spec": expert.spec(),
+            "step": step,
+            "losses": losses,
+            "history": history,
+            "best_step": best_step,
+            "best_val": best_val,
+        }
 
     end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
     expert.train()
     train_s = 0.0
-    bar = tqdm(total=cfg.steps, initial=start, desc=desc, unit="step", disable=not progress, leave=False,
-               dynamic_ncols=True, mininterval=0.5)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        desc=desc,
+        unit="step",
+        disable=not progress,
+        leave=False,
+        dynamic_ncols=True,
+        mininterval=0.5,
+    )
     try:
         for step in range(start, end):
             t0 = time.perf_counter()
@@ -393,8 +474,9 @@ def _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerpri
             factor = lr_factor(step, cfg)
             for group in opt.param_groups:
                 group["lr"] = cfg.lr * factor
-            loss = cfm_loss(expert, train.actions[rows], train_ctx[rows], generator=gen,
-                            schedule=cfg.tau_schedule)
+            loss = cfm_loss(
+                expert, train.actions[rows], train_ctx[rows], generator=gen, schedule=cfg.tau_schedule
+            )
             bad = None if torch.isfinite(loss) else "loss"
             if bad is None:
                 opt.zero_grad(set_to_none=True)
@@ -412,8 +494,14 @@ def _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerpri
             losses.append(float(loss.detach()))
             done = step + 1
             if log:
-                log({"train/fm_loss": losses[-1], "train/lr": cfg.lr * factor, "train/grad_norm": float(grad_norm)},
-                    done)
+                log(
+                    {
+                        "train/fm_loss": losses[-1],
+                        "train/lr": cfg.lr * factor,
+                        "train/grad_norm": float(grad_norm),
+                    },
+                    done,
+                )
             if done % cfg.val_every == 0 or done == cfg.steps:
                 current = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
                 history.append({"step": done, **current})
@@ -431,15 +519,31 @@ def _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerpri
     finally:
         bar.close()
 
-    result = TrainResult(best_step, best_val, history[-1], history, losses,
-                         resumed_from=start if resumed is not None else None, train_s=train_s)
+    result = TrainResult(
+        best_step,
+        best_val,
+        history[-1],
+        history,
+        losses,
+        resumed_from=start if resumed is not None else None,
+        train_s=train_s,
+    )
     if end < cfg.steps:  # interrupted on purpose (stop_after): resumable, nothing final written
         result.wall_s = time.perf_counter() - t_call
         return result
     expert.load_state_dict(best_state)
-    config = {"train": asdict(cfg), "init": init, "init_fingerprint": init_fp, "best_step": best_step,
-              "best_val": best_val, "final_val": history[-1], "n_train_windows": len(train),
-              "n_val_windows": len(val), "context_tokens": contexts.n_tokens, **meta}
+    config = {
+        "train": asdict(cfg),
+        "init": init,
+        "init_fingerprint": init_fp,
+        "best_step": best_step,
+        "best_val": best_val,
+        "final_val": history[-1],
+        "n_train_windows": len(train),
+        "n_val_windows": len(val),
+        "context_tokens": contexts.n_tokens,
+        **meta,
+    }
     result.checkpoint = save_expert(out_dir, expert, config)
     result.wall_s = time.perf_counter() - t_call
     return result

@@ -31,6 +31,7 @@ import json
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, ClassVar
 
 import cv2
@@ -175,6 +176,22 @@ def history_features(history: Tensor) -> Tensor:
     speed = (d * heading).sum(-1) / HISTORY_DT
     speed[:, -1] = estimate_v0(h)
     return torch.cat([h, speed[..., None]], dim=-1).to(torch.float32)
+
+
+@lru_cache
+def history_map_digest(dim: int) -> str:
+    """Hash of ``history_tokens`` on a fixed probe trajectory (a braking, curving drive).
+
+    Backbones put it in their config, so a change to the history map or to the v0 estimate it uses
+    (truckvla.actions) changes the backbone id instead of silently reusing stale cached tokens. The
+    map runs in float64 and is rounded to float32, so the hash is the same on every machine.
+    """
+    t = np.arange(N_HISTORY) * HISTORY_DT - (N_HISTORY - 1) * HISTORY_DT
+    s = 22.0 * t - 0.4 * t**2  # 22 m/s at t0, braking at 0.8 m/s^2
+    yaw = 0.004 * s  # curvature 1/250 m
+    probe = np.stack([np.sin(yaw) / 0.004, (1 - np.cos(yaw)) / 0.004, yaw], -1)
+    tokens = history_tokens(torch.from_numpy(probe)[None], dim)
+    return hashlib.sha256(tokens.numpy().tobytes()).hexdigest()[:12]
 
 
 def history_tokens(history: Tensor, dim: int) -> Tensor:

@@ -5,8 +5,8 @@ Network code from the ``efficientnet-lite-pytorch`` package, weights from the
 ``torch.load(weights_only=True)``; nothing is downloaded). The network is built for the actual input
 size (its TF-style "same" padding is static), loaded strictly, and then every BatchNorm is folded
 into the convolution before it (eval-mode BN is an affine map, so this is the same function up to
-float rounding and ~1.4x faster on CPU). All tensors are buffers: the module has no parameters.
-It runs in eval mode under ``torch.inference_mode`` with channels_last activations.
+float rounding and ~1.2-1.3x faster on CPU, bench/embed.py). All tensors are buffers: the module
+has no parameters. It runs in eval mode under ``torch.inference_mode`` with channels_last activations.
 
 Preprocessing: RGB uint8 -> (x - 127) / 128, the TF EfficientNet-Lite convention these converted
 weights were trained with (the stem's BatchNorm statistics match it far better than the
@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 from functools import cache, cached_property
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,7 @@ from truckvla.backbones.base import (
     N_IMAGES,
     FrozenBackbone,
     TokenSpan,
+    history_map_digest,
     history_tokens,
     sinusoid,
 )
@@ -193,10 +195,13 @@ class EfficientNetLite0(FrozenBackbone):
         return torch.cat(parts, dim=-1)  # [16 g^2, d]
 
     def config(self) -> dict[str, Any]:
+        """What the output depends on. Changing the image-token code here means bumping LAYOUT_VERSION;
+        the history map is covered by its probe digest (truckvla.backbones.base.history_map_digest)."""
         return {"name": self.name, "layout_version": LAYOUT_VERSION, "weights_sha256": weights_digest(),
+                "network": f"efficientnet-lite-pytorch {version('efficientnet-lite-pytorch')}",
                 "input_size": list(self.input_size), "normalize": [MEAN, STD], "grid": self.grid,
                 "dim": self.dim, "seed": self.seed, "feature_scale": FEATURE_SCALE,
-                "position_base": POSITION_BASE}
+                "position_base": POSITION_BASE, "history_map": history_map_digest(self.dim)}
 
     def layout(self) -> list[TokenSpan]:
         g, n = self.grid, self.n_image_tokens
