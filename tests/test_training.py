@@ -157,9 +157,10 @@ def test_validation_is_deterministic_and_the_same_for_equal_weights(task):
     assert validate(a, val, contexts, 7, samples=3) == validate(b, val, contexts, 7, samples=3)
 
 
-def test_resuming_an_interrupted_run_gives_the_same_final_weights(task, tmp_path):
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_resuming_an_interrupted_run_gives_the_same_final_weights(task, tmp_path, ema_decay):
     train, val, contexts = task
-    cfg = dataclasses.replace(TRAIN, steps=24, val_every=8, checkpoint_every=5)
+    cfg = dataclasses.replace(TRAIN, steps=24, val_every=8, checkpoint_every=5, ema_decay=ema_decay)
     whole = new_expert()
     r_whole = train_expert(whole, train, val, contexts, cfg, tmp_path / "a", progress=False)
 
@@ -252,3 +253,16 @@ def test_window_sets_select_by_scenario_and_spread_evenly(task):
     # targets decode back onto the logged future: x* = T(Y*, v0) and D(x*, v0) ~ Y*
     err = (actions_to_trajectory(sub.actions, sub.v0)[..., :2] - sub.future[..., :2]).norm(dim=-1)
     assert float(err.max()) < 0.05
+
+
+def test_an_exponential_moving_average_is_what_gets_validated_and_kept(task, tmp_path):
+    train, val, contexts = task
+    cfg = dataclasses.replace(TRAIN, steps=20, val_every=10, ema_decay=0.9)
+    plain, averaged = new_expert(), new_expert()
+    r_plain = train_expert(
+        plain, train, val, contexts, dataclasses.replace(cfg, ema_decay=0.0), tmp_path / "p", progress=False
+    )
+    r_ema = train_expert(averaged, train, val, contexts, cfg, tmp_path / "e", progress=False)
+    assert r_ema.losses == r_plain.losses  # the same optimization; only what is evaluated differs
+    assert r_ema.history[0] == r_plain.history[0] and r_ema.history[1:] != r_plain.history[1:]
+    assert validate(averaged, val, contexts, cfg.val_seed) == r_ema.best_val

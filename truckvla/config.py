@@ -167,8 +167,11 @@ class TrainConfig:
     seed: int  # step s's batch, noise and flow times come from (seed, s): resumable, reproducible
     val_seed: int  # seed of the fixed validation noise (the same for every model: matched noise)
     threads: int  # torch CPU threads; 0 = one per core
+    ema_decay: float = 0.0  # validate/keep an exponential moving average of the weights; 0 = off
 
     def __post_init__(self):
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay: must be in [0, 1), got {self.ema_decay}")
         for name in ("steps", "batch_size", "lr", "val_every", "val_samples", "checkpoint_every"):
             _positive(name, getattr(self, name))
         for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
@@ -301,8 +304,17 @@ class FVSConfig:
     train: SteerTrainConfig
 
     def __post_init__(self):
-        for name in ("alpha", "lambda_b", "lambda_t", "lambda_nr", "beta", "regularization",
-                     "traj_action_weight", "traj_position_weight", "eta_max_windows"):
+        for name in (
+            "alpha",
+            "lambda_b",
+            "lambda_t",
+            "lambda_nr",
+            "beta",
+            "regularization",
+            "traj_action_weight",
+            "traj_position_weight",
+            "eta_max_windows",
+        ):
             _non_negative(name, getattr(self, name))
         for name in ("R_min", "far_bound", "n_fourier"):
             _positive(name, getattr(self, name))
@@ -365,8 +377,10 @@ def _check_override_keys(over: Any, base: Any, path: str, source: str) -> None:
         if key not in base:
             raise ParamsError(f"{source}: {path}.{key}: unknown key (known: {sorted(base)})")
         if f"{path}.{key}".endswith("ingest.sources"):
-            raise ParamsError(f"{source}: {path}.{key}: dvc.yaml reads ingest.sources as stage deps, "
-                              "so it cannot vary by profile; set it in the base `ingest:` section")
+            raise ParamsError(
+                f"{source}: {path}.{key}: dvc.yaml reads ingest.sources as stage deps, "
+                "so it cannot vary by profile; set it in the base `ingest:` section"
+            )
         if isinstance(value, dict) and isinstance(base[key], dict):
             _check_override_keys(value, base[key], f"{path}.{key}", source)
 
@@ -428,8 +442,10 @@ def _build(tp: Any, value: Any, path: str, source: str) -> Any:
         if not isinstance(value, dict):
             raise ParamsError(f"{where}: expected a mapping, got {type(value).__name__} {value!r}")
         key_tp, val_tp = typing.get_args(tp)
-        return {_build(key_tp, k, path, source): _build(val_tp, v, _join(path, str(k)), source)
-                for k, v in value.items()}
+        return {
+            _build(key_tp, k, path, source): _build(val_tp, v, _join(path, str(k)), source)
+            for k, v in value.items()
+        }
     if tp is Any:
         return value
     if tp is float:

@@ -10,7 +10,8 @@
   fixed seeded noise (``cfg.val_seed``: the same noise for every model), decoded with D from the
   window's v0; plus the flow-matching loss at fixed seeded (eps, tau). Run at step 0, every
   ``val_every`` steps and at the end; the best checkpoint is the lowest validation ADE (ties: the
-  earlier), so selection never sees test data;
+  earlier), so selection never sees test data. With ``cfg.ema_decay > 0`` the validated and kept
+  weights are an exponential moving average of the trained ones;
 * checkpoints: ``work_dir/last.safetensors`` (weights, optimizer state, best weights so far) +
   ``last.json`` (step, losses, validation history, a fingerprint of config + data + init) every
   ``checkpoint_every`` steps; the selected model goes to ``out_dir/model.safetensors`` +
@@ -300,10 +301,12 @@ def _save_last(
     opt: torch.optim.Optimizer,
     best_state: dict[str, Tensor],
     meta: dict,
+    ema: dict[str, Tensor] | None = None,
 ) -> Path:
     work_dir.mkdir(parents=True, exist_ok=True)
     tensors = {f"model/{k}": v.detach().clone() for k, v in expert.state_dict().items()}
     tensors.update({f"best/{k}": v for k, v in best_state.items()})
+    tensors.update({f"ema/{k}": v.clone() for k, v in (ema or {}).items()})
     opt_state = opt.state_dict()
     for idx, st in opt_state["state"].items():
         for key, value in st.items():
@@ -320,7 +323,7 @@ def _save_last(
 
 def _load_last(
     work_dir: Path, expert: ActionExpert, opt: torch.optim.Optimizer, fingerprint: str
-) -> tuple[dict, dict[str, Tensor]] | None:
+) -> tuple[dict, dict[str, Tensor], dict[str, Tensor]] | None:
     weights, meta_path = work_dir / f"{LAST}.safetensors", work_dir / f"{LAST}.json"
     if not (weights.is_file() and meta_path.is_file()):
         return None
@@ -331,6 +334,7 @@ def _load_last(
     tensors = load_file(str(weights))
     model = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
     best = {k[len("best/") :]: v for k, v in tensors.items() if k.startswith("best/")}
+    ema = {k[len("ema/") :]: v for k, v in tensors.items() if k.startswith("ema/")}
     check_state_fits(expert, model, meta.get("spec"), str(weights))
     expert.load_state_dict(model)
     state: dict[int, dict[str, Tensor]] = {}
@@ -339,7 +343,34 @@ def _load_last(
             _, idx, key = k.split("/")
             state.setdefault(int(idx), {})[key] = v.reshape(()) if key == "step" else v
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-    return meta, best
+    return meta, best, ema
+
+
+class _EMA:
+    """Exponential moving average of the weights, decay min(decay, (1 + n) / (10 + n)) after n updates
+    (so early averages are not anchored at the initialization)."""
+
+    def __init__(self, expert: ActionExpert, decay: float, state: dict[str, Tensor] | None = None):
+        self.expert, self.decay = expert, decay
+        own = expert.state_dict()
+        self.state = state if state else {k: v.detach().clone() for k, v in own.items()}
+
+    def update(self, n_updates: int) -> None:
+        d = min(self.decay, (1 + n_updates) / (10 + n_updates))
+        with torch.no_grad():
+            for k, v in self.expert.state_dict().items():
+                if v.is_floating_point():
+                    self.state[k].lerp_(v, 1.0 - d)
+                else:
+                    self.state[k].copy_(v)
+
+    def swap(self) -> None:
+        """Exchange the live weights and the average (call twice to restore)."""
+        with torch.no_grad():
+            for k, v in self.expert.state_dict().items():
+                tmp = v.clone()
+                v.copy_(self.state[k])
+                self.state[k].copy_(tmp)
 
 
 # ------------------------------------------------------------------------------------------ the loop
@@ -428,13 +459,18 @@ def _train(
     stream = _BatchStream(len(train), cfg.batch_size, cfg.seed)
 
     resumed = _load_last(work_dir, expert, opt, fingerprint)
+    ema = None
     if resumed is not None:
-        state, best_state = resumed
+        state, best_state, ema_state = resumed
+        if cfg.ema_decay > 0:
+            ema = _EMA(expert, cfg.ema_decay, ema_state)
         start, losses, history = state["step"], state["losses"], state["history"]
         best_step, best_val = state["best_step"], state["best_val"]
         print(f"{desc}: resuming from {work_dir / LAST}.safetensors at step {start}/{cfg.steps}")
     else:
         start, losses, history = 0, [], []
+        if cfg.ema_decay > 0:
+            ema = _EMA(expert, cfg.ema_decay)
         first = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
         history.append({"step": 0, **first})
         best_step, best_val = 0, first
@@ -487,9 +523,11 @@ def _train(
                     bad = "gradient norm"
             if bad is not None:
                 ids = [train.window_ids[i] for i in rows.tolist()]
-                kept = _save_last(work_dir, expert, opt, best_state, snapshot(step))
+                kept = _save_last(work_dir, expert, opt, best_state, snapshot(step), ema and ema.state)
                 raise NonFiniteLossError(step, ids, bad, kept)
             opt.step()
+            if ema is not None:
+                ema.update(step)
             train_s += time.perf_counter() - t0
             losses.append(float(loss.detach()))
             done = step + 1
@@ -503,6 +541,8 @@ def _train(
                     done,
                 )
             if done % cfg.val_every == 0 or done == cfg.steps:
+                if ema is not None:
+                    ema.swap()  # validate (and keep) the averaged weights
                 current = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
                 history.append({"step": done, **current})
                 if log:
@@ -510,11 +550,13 @@ def _train(
                 if current[VAL_METRIC] < best_val[VAL_METRIC]:
                     best_step, best_val = done, current
                     best_state = {k: v.detach().clone() for k, v in expert.state_dict().items()}
+                if ema is not None:
+                    ema.swap()
                 bar.set_postfix(loss=f"{losses[-1]:.3f}", val_ade=f"{current[VAL_METRIC]:.2f}")
             elif done % 10 == 0:
                 bar.set_postfix(loss=f"{losses[-1]:.3f}", val_ade=f"{history[-1][VAL_METRIC]:.2f}")
             if done % cfg.checkpoint_every == 0 or done == end:
-                _save_last(work_dir, expert, opt, best_state, snapshot(done))
+                _save_last(work_dir, expert, opt, best_state, snapshot(done), ema and ema.state)
             bar.update(1)
     finally:
         bar.close()
