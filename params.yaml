@@ -87,7 +87,7 @@ expert:                  # the flow-matching action expert (sized by bench/train
 base:                    # the car-pretrained expert ("off-the-shelf" model)
   corpus: car
   train:
-    steps: 900
+    steps: 2000          # trained once for the whole study: long enough to be a converged car model
     batch_size: 32
     lr: 1.0e-3
     weight_decay: 0.01
@@ -95,13 +95,13 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
     min_lr_ratio: 0.05
     grad_clip: 1.0
     tau_schedule: beta
-    val_every: 300
+    val_every: 400
     val_max_windows: 100
     val_samples: 1
-    checkpoint_every: 100
+    checkpoint_every: 200
     seed: 1
     val_seed: 12345
-    threads: 0
+    threads: 1           # robust on a shared 2-core machine (see README "Stage I"); 0 = every core
 
 sft:                     # Targeted / General / General->Targeted truck SFT, all from Base
   train:                 # the common update budget: every SFT and sweep run uses exactly this
@@ -113,13 +113,13 @@ sft:                     # Targeted / General / General->Targeted truck SFT, all
     min_lr_ratio: 0.05
     grad_clip: 1.0
     tau_schedule: beta
-    val_every: 100
+    val_every: 75
     val_max_windows: 100
     val_samples: 1
-    checkpoint_every: 100
+    checkpoint_every: 75
     seed: 2
     val_seed: 12345
-    threads: 0
+    threads: 1           # also the sweep's: two 1-thread members in parallel use both cores best
 
 fvs:                     # Stage II on the frozen sft-targeted expert: FVS and the final-action residual
   alpha: 1.0             # steering strength: x_{k+1} = x_k + dtau (v_k + alpha dv_k); 0 = the SFT sampler
@@ -157,7 +157,7 @@ fvs:                     # Stage II on the frozen sft-targeted expert: FVS and t
     val_samples: 1
     seed: 3
     val_seed: 12345
-    threads: 0
+    threads: 1           # small per-step ops: 1 thread is fast and robust on a busy CPU; 0 = one per core
 
 profiles:
   smoke:                 # the test suite's end-to-end profile: a few minutes
@@ -191,7 +191,6 @@ profiles:
         val_max_windows: 0
         val_samples: 4
         checkpoint_every: 50
-        threads: 1
     sft:
       train:
         steps: 100
@@ -201,7 +200,6 @@ profiles:
         val_max_windows: 0
         val_samples: 4
         checkpoint_every: 50
-        threads: 1
     fvs:
       eta_max_windows: 0
       train:
@@ -211,7 +209,6 @@ profiles:
         val_every: 12
         val_max_windows: 0
         val_samples: 4
-        threads: 1
   default: {}
   paper:                 # the paper's scenario counts (needs a large machine)
     synth:

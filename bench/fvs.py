@@ -6,7 +6,7 @@ random (the cost does not depend on them), the context is 80 tokens of width 128
 embed cache. Each timing is the best of several interleaved rounds, so a busy shared CPU inflates
 them less. Target: FVS adds <= 20 % to SFT sampling at K = 10.
 
-Run: .venv/bin/python bench/fvs.py [--profile default] [--threads 2]
+Run: .venv/bin/python bench/fvs.py [--profile default] [--threads 1]
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def best_time(fn, rounds: int, reps: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", default="default")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (fvs.train.threads is 1)")
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

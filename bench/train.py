@@ -1,13 +1,17 @@
 """Training throughput of the action expert (the SFT hot path) against this machine's matmul peak.
 
-Runs the real training loop (truckvla.training.train_expert: AdamW, schedule, clipping, seeded
-batches) with the `default` profile's expert and `sft.train` batch size on synthetic windows and
-contexts of the embed cache's shape (n_tokens x dim from params `embed`), and prints steps/s,
-samples/s, the achieved GFLOP/s (analytic matmul + attention FLOPs, training = 3 x forward) as a
-share of the measured fp32 matmul peak, one validation pass, and the process's peak memory.
+Runs the real training loop (truckvla.training.train_expert: fused AdamW, schedule, clipping, seeded
+batches and noise) with the `default` profile's expert and `sft.train` batch size on synthetic
+windows and contexts of the embed cache's shape (n_tokens x dim from params `embed`), and prints
+steps/s, samples/s, the achieved GFLOP/s (analytic matmul + attention FLOPs, training = 3 x forward;
+torch's FlopCounterMode agrees on the matmuls but does not count CPU attention) as a share of the
+measured fp32 matmul peak at the same thread count, one validation pass, and the peak memory.
 `--sizes` also times other expert sizes (the table behind the choice in params.yaml).
 
-Run: .venv/bin/python bench/train.py [--steps 60] [--threads 2] [--batch N] [--sizes]
+Every figure is the best of `--rounds` interleaved rounds, so a machine shared with other work
+still gives its unloaded numbers as long as it has some quiet seconds.
+
+Run: .venv/bin/python bench/train.py [--steps 20] [--rounds 5] [--threads N] [--batch N] [--sizes]
 """
 
 from __future__ import annotations
@@ -30,20 +34,15 @@ from truckvla.training import TensorContexts, train_expert, validate
 TARGET_SHARE = 0.40
 
 
-def matmul_peak_gflops(threads: int, seconds: float = 2.0) -> float:
-    """Best fp32 GEMM rate over a few square sizes (GFLOP/s): the machine's practical peak."""
-    torch.set_num_threads(threads)
-    best = 0.0
-    for size in (512, 1024, 2048):
-        a, b = torch.randn(size, size), torch.randn(size, size)
-        for _ in range(2):
-            a @ b
-        reps, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds / 3:
-            a @ b
-            reps += 1
-        best = max(best, 2 * size**3 * reps / (time.perf_counter() - start) / 1e9)
-    return best
+def matmul_rate(size: int, seconds: float = 0.4) -> float:
+    """fp32 GEMM GFLOP/s of one square size."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    reps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        reps += 1
+    return 2 * size**3 * reps / (time.perf_counter() - start) / 1e9
 
 
 def synthetic(n: int, n_tokens: int, dim: int, seed: int = 0):
@@ -70,30 +69,26 @@ def synthetic(n: int, n_tokens: int, dim: int, seed: int = 0):
     return windows, TensorContexts(windows.window_ids, torch.randn(n, n_tokens, dim, generator=g))
 
 
-def time_training(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int) -> tuple[float, ActionExpert]:
+def seconds_per_step(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int) -> float:
+    """One timing round: `steps` updates of the real loop (validation excluded: TrainResult.train_s)."""
     torch.manual_seed(0)
     expert = ActionExpert(cfg, contexts.dim)
     run_cfg = dataclasses.replace(
-        train_cfg,
-        steps=steps,
-        warmup_steps=min(train_cfg.warmup_steps, steps - 1),
-        val_every=10**9,
-        checkpoint_every=10**9,
+        train_cfg, steps=steps, warmup_steps=1, val_every=10**9, checkpoint_every=10**9, ema_decay=0.0
     )
     train, val = (
-        windows.subset(range(len(windows) - 64)),
-        windows.subset(range(len(windows) - 64, len(windows))),
+        windows.subset(range(len(windows) - 8)),
+        windows.subset(range(len(windows) - 8, len(windows))),
     )
     with tempfile.TemporaryDirectory() as tmp:
-        warm = dataclasses.replace(run_cfg, steps=5, warmup_steps=1)
-        train_expert(ActionExpert(cfg, contexts.dim), train, val, contexts, warm, tmp + "/w", progress=False)
         result = train_expert(expert, train, val, contexts, run_cfg, tmp + "/r", progress=False)
-    return result.train_s / steps, expert
+    return result.train_s / steps
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=20, help="updates per timing round")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the best is reported")
     ap.add_argument(
         "--threads", type=int, default=0, help="0 = the profile's sft.train.threads (0 = all cores)"
     )
@@ -104,48 +99,62 @@ def main() -> None:
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml", profile="default")
     train_cfg = params.sft.train
     threads = args.threads or train_cfg.threads or torch.get_num_threads()
+    torch.set_num_threads(threads)
     train_cfg = dataclasses.replace(train_cfg, threads=threads, batch_size=args.batch or train_cfg.batch_size)
     n_tokens = 16 * params.embed.grid**2 + 16
     dim = params.embed.dim
-    windows, contexts = synthetic(1024, n_tokens, dim)
-    peak = matmul_peak_gflops(threads)
+    windows, contexts = synthetic(512, n_tokens, dim)
 
-    print(f"torch {torch.__version__}, threads={threads}, context {n_tokens} tokens x {dim}, float32")
-    print(f"measured fp32 matmul peak: {peak:.1f} GFLOP/s")
     configs = [params.expert]
     if args.sizes:
         e = params.expert
         configs += [
             dataclasses.replace(e, n_layers=3),
             dataclasses.replace(e, n_layers=4),
+            dataclasses.replace(e, d_model=96),
             dataclasses.replace(e, d_model=192, n_layers=3),
             dataclasses.replace(e, d_model=256, n_layers=4),
-            dataclasses.replace(e, d_model=96, n_layers=2),
         ]
-    for i, cfg in enumerate(configs):
-        sec, expert = time_training(cfg, train_cfg, windows, contexts, args.steps)
-        b = train_cfg.batch_size
-        flops = 3 * expert.flops_per_sample(n_tokens) * b
-        gflops = flops / sec / 1e9
+    best = [float("inf")] * len(configs)
+    peak = 0.0
+    seconds_per_step(configs[0], train_cfg, windows, contexts, 3)  # warm-up
+    for _ in range(args.rounds):
+        peak = max([peak] + [matmul_rate(s) for s in (512, 1024, 2048)])
+        for i, cfg in enumerate(configs):
+            best[i] = min(best[i], seconds_per_step(cfg, train_cfg, windows, contexts, args.steps))
+
+    print(
+        f"torch {torch.__version__}, threads={threads}, context {n_tokens} tokens x {dim}, float32, "
+        f"best of {args.rounds} rounds of {args.steps} steps"
+    )
+    print(f"measured fp32 matmul peak (512/1024/2048 square GEMMs): {peak:.1f} GFLOP/s")
+    b = train_cfg.batch_size
+    chosen_share = 0.0
+    for i, (cfg, sec) in enumerate(zip(configs, best, strict=True)):
+        expert = ActionExpert(cfg, dim)
+        gflops = 3 * expert.flops_per_sample(n_tokens) * b / sec / 1e9
         tag = "chosen" if i == 0 else "      "
+        if i == 0:
+            chosen_share = gflops / peak
         print(
             f"{tag} d={cfg.d_model} layers={cfg.n_layers} heads={cfg.n_heads} ffn={cfg.ffn_mult}x "
             f"params={expert.n_params() / 1e6:.2f}M batch={b}: {1 / sec:6.2f} steps/s "
-            f"{b / sec:7.0f} samples/s "
+            f"{b / sec:6.0f} samples/s "
             f"{sec * 1e3:6.1f} ms/step {gflops:6.1f} GFLOP/s = {gflops / peak:5.1%} of peak; "
             f"{train_cfg.steps} steps = {train_cfg.steps * sec:5.1f} s"
         )
-        if i == 0:
-            chosen = (gflops, expert)
-    gflops, expert = chosen
-    val = windows.subset(range(len(windows) - 100, len(windows)))
-    start = time.perf_counter()
-    validate(expert, val, contexts, seed=0)
-    val_s = time.perf_counter() - start
+    torch.manual_seed(0)
+    expert = ActionExpert(params.expert, dim)
+    val = windows.subset(range(100))
+    val_s = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        validate(expert, val, contexts, seed=0)
+        val_s = min(val_s, time.perf_counter() - start)
     print(f"validation, {len(val)} windows x K={params.expert.sample_steps} Euler steps: {val_s:.2f} s")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak memory (RSS): {rss:.0f} MB")
-    ok = gflops / peak >= TARGET_SHARE
+    ok = chosen_share >= TARGET_SHARE
     print(f"target >= {TARGET_SHARE:.0%} of peak at the default batch size: {'met' if ok else 'NOT met'}")
 
 

@@ -174,3 +174,19 @@ def test_best_of_runs_all_candidates_in_one_batch_equal_to_sampling_each_on_its_
         repeated = euler_sample(e, z.repeat_interleave(16, 0), noise.reshape(48, 64, 2)).actions
     torch.testing.assert_close(cands.reshape(48, 64, 2), repeated, atol=1e-5, rtol=1e-5)
     assert math.isfinite(float(cands.abs().max()))
+
+
+def test_best_of_takes_windows_in_chunks_without_changing_the_candidates():
+    e = tiny()
+    _, z = data(5)
+    noise = torch.randn(5, 16, 64, 2)
+    calls = []
+    handle = e.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
+    with torch.no_grad():
+        chunked = best_of(e, z, noise, max_rows=32)  # 2 windows x 16 candidates per batch
+    handle.remove()
+    assert calls == [32] * 10 + [32] * 10 + [16] * 10
+    with torch.no_grad():
+        torch.testing.assert_close(chunked, best_of(e, z, noise), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="noise has 4 windows but the context has 5"):
+        best_of(e, z, noise[:4])

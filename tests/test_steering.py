@@ -34,6 +34,7 @@ from truckvla.steering import (
     difficulty_reference,
     difficulty_weight,
     far_sample,
+    final_state,
     fvs_sample,
     load_steering,
     n_trainable,
@@ -140,10 +141,12 @@ def test_zero_initialized_fvs_and_residual_leave_the_first_rollout_unchanged(arc
     with torch.no_grad():
         sft = euler_sample(e, ctx, noise, return_all=True)
         steered = fvs_sample(e, fvs, ctx, noise, alpha=1.0, return_all=True, record=True)
-        corrected, rollout = far_sample(e, far, ctx, noise)
+        corrected, x_final = far_sample(e, far, ctx, noise)
+        _, h_final = final_state(e, ctx, noise)
     assert torch.equal(steered.result.xs, sft.xs)
     assert torch.equal(steered.raw_corrections, torch.zeros_like(steered.raw_corrections))
-    assert torch.equal(corrected, sft.actions) and torch.equal(rollout.actions, sft.actions)
+    assert torch.equal(corrected, sft.actions) and torch.equal(x_final, sft.actions)
+    assert torch.equal(h_final, sft.hidden[-1])  # the residual sees the last step's hidden states
 
 
 def test_training_rollouts_share_the_noise_and_the_same_seed_gives_the_same_frozen_rollout():

@@ -155,6 +155,9 @@ def euler_sample(
     )
 
 
+BEST_OF_ROWS = 64  # rollouts per batch of best_of: ~4k action tokens keep the activations in cache on a CPU
+
+
 def best_of(
     expert: ActionExpert,
     context: Tensor | ContextMemory,
@@ -162,16 +165,25 @@ def best_of(
     *,
     steps: int | None = None,
     correction: Correction | None = None,
+    max_rows: int = BEST_OF_ROWS,
 ) -> Tensor:
-    """Candidate actions [B, G, 64, 2] from noise [B, G, 64, 2], all B*G rollouts in one batch.
-
-    The context of each window is shared by its G candidates inside the expert's cross-attention
-    (the repeated-context result, without copying it); no Python loop over candidates.
-    """
+    """Candidate actions [B, G, 64, 2] from noise [B, G, 64, 2]: every window's G candidates are one
+    batch (its context projected once and shared by them inside the cross-attention: the repeated-
+    context result without copying it). No Python loop over candidates; windows are taken
+    max(1, max_rows // G) at a time (measured fastest on CPU, see bench/sample.py)."""
     if noise.dim() != 4:
         raise ValueError(f"noise must be [B, G, 64, 2], got {tuple(noise.shape)}")
     b, g = noise.shape[:2]
-    out = euler_sample(
-        expert, context, noise.reshape(b * g, *noise.shape[2:]), steps=steps, correction=correction
-    )
-    return out.actions.view(b, g, *noise.shape[2:])
+    memory = context if isinstance(context, ContextMemory) else expert.encode_context(context)
+    if memory.batch != b:
+        raise ValueError(f"noise has {b} windows but the context has {memory.batch}")
+    per = max(1, max_rows // g)
+    outs = []
+    for start in range(0, b, per):
+        part = ContextMemory(tuple((k[start : start + per], v[start : start + per]) for k, v in memory.kv))
+        chunk = noise[start : start + per]
+        out = euler_sample(
+            expert, part, chunk.reshape(-1, *noise.shape[2:]), steps=steps, correction=correction
+        )
+        outs.append(out.actions.view(chunk.shape))
+    return torch.cat(outs) if len(outs) > 1 else outs[0]

@@ -20,8 +20,8 @@ Validation (at step 0, every ``val_every`` steps and at the end) is the SFT vali
 scenario-equal mean over ``val_samples`` rollouts per window from the *same* seeded noise
 truckvla.training.validate uses, so SFT, FVS and both residuals are compared on matched noise. The
 selected weights are those of the lowest validation ADE (ties: the earlier; step 0 is the untouched
-frozen SFT). Each validation also records the objective on a fixed probe batch (fixed windows and
-noise), a noise-free view of whether training lowers it.
+frozen SFT). Each validation also records, on a fixed probe batch of training windows with fixed
+noise, the objective and the steered ADE@6.4s: a noise-free view of whether training lowers them.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from truckvla.steering import (
     difficulty_reference,
     difficulty_weight,
     far_sample,
+    final_state,
     fvs_sample,
     remaining_time,
     residual_target,
@@ -85,7 +86,7 @@ class SteerResult:
     best_step: int  # step of the selected weights (0 = the untouched frozen SFT)
     best_val: dict[str, float]
     final_val: dict[str, float]
-    history: list[dict] = field(default_factory=list)  # [{"step", "ade@6.4s", "fde@6.4s", "probe/loss"}]
+    history: list[dict] = field(default_factory=list)  # [{"step", "ade@6.4s", "fde@6.4s", "probe/..."}]
     losses: list[float] = field(default_factory=list)  # training objective of every step
     terms: list[dict[str, float]] = field(default_factory=list)  # its unweighted terms per step
     train_s: float = 0.0  # time inside optimizer steps
@@ -200,8 +201,10 @@ def steer_loss(expert: ActionExpert, module: Module, memory: ContextMemory, nois
     weights = _weights(cfg)
     is_fvs = isinstance(module, FlowVelocitySteering)
     with torch.no_grad():
-        frozen = euler_sample(expert, memory, noise, return_all=not is_fvs, expert_grad=False)
-        x_sft = frozen.actions
+        if is_fvs:
+            x_sft = euler_sample(expert, memory, noise, expert_grad=False).actions
+        else:
+            x_sft, h_final = final_state(expert, memory, noise)
         err_sft = ade(actions_to_trajectory(x_sft, v0, check_finite=False), future)
         e_sft = trajectory_error(x_sft, x_star, v0, future, weights)
         eta = difficulty_weight(err_sft, reference)
@@ -213,7 +216,7 @@ def steer_loss(expert: ActionExpert, module: Module, memory: ContextMemory, nois
                                cfg.R_min)
         x_theta = res.actions
     else:
-        dv = module(x_sft, frozen.hidden[-1])
+        dv = module(x_sft, h_final)
         target = residual_target(x_star, x_sft, eta, cfg.beta)
         x_theta = x_sft + dv
     e_theta = trajectory_error(x_theta, x_star, v0, future, weights)
@@ -234,14 +237,18 @@ class _Probe:
         self.noise = torch.randn(len(self.windows), expert.horizon, 2, generator=gen)
 
     @torch.no_grad()
-    def __call__(self, expert: ActionExpert, module: Module, cfg: FVSConfig, reference: float) -> float:
+    def __call__(self, expert: ActionExpert, module: Module, cfg: FVSConfig,
+                 reference: float) -> dict[str, float]:
+        """{"probe/loss": the objective, "probe/ade@6.4s": the steered rollouts' ADE (scenario-equal)}."""
         w = self.windows
         was = module.training
         module.eval()
-        loss, _ = steer_loss(expert, module, expert.encode_context(self.ctx), self.noise, w.actions, w.v0,
-                             w.future, cfg, reference, gradient="detached")
+        loss, terms = steer_loss(expert, module, expert.encode_context(self.ctx), self.noise, w.actions, w.v0,
+                                 w.future, cfg, reference, gradient="detached")
         module.train(was)
-        return float(loss)
+        pred = actions_to_trajectory(terms["x_theta"], w.v0, check_finite=False)
+        return {"probe/loss": float(loss), f"probe/{VAL_METRIC}": scenario_equal_mean(ade(pred, w.future),
+                                                                                      w.scenario_ids)}
 
 
 # ------------------------------------------------------------------------------------------- the loop
@@ -284,7 +291,7 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
         metrics = dict(first) if first is not None else validate_steering(
             expert, module, val, val_ctx, tc.val_seed, tc.val_samples, cfg.alpha)
         metrics = {VAL_METRIC: metrics[VAL_METRIC], "fde@6.4s": metrics["fde@6.4s"],
-                   "probe/loss": probe(expert, module, cfg, reference)}
+                   **probe(expert, module, cfg, reference)}
         if log:
             log({f"val/{k}" if "/" not in k else k: v for k, v in metrics.items()}, step)
         return {"step": step, **metrics}

@@ -15,10 +15,10 @@ trainable residual networks refine it without touching its weights:
   states at the last Euler step. The rollout itself is the unchanged SFT rollout.
 
 Both come as an ``"mlp"`` and a ``"transformer"`` architecture over the 64 per-waypoint tokens. Each
-token embeds its own inputs (FVS: x_k, v_k; FAR: x_K) with one linear map and adds a bias-free linear
-map of the expert hidden state; FVS adds a per-step vector (a linear map of Fourier features of tau_k
-plus a learned embedding of the step index k, computed once per step). Then a GELU MLP (``"mlp"``) or
-pre-norm self-attention blocks (``"transformer"``).
+token is a linear map of its inputs (FVS: [x_k, v_k, h_k]; FAR: [x_K, h_final]); FVS adds a per-step
+vector (a linear map of Fourier features of tau_k plus a learned embedding of the step index k, once
+per step, not per token). Then a GELU MLP (``"mlp"``) or pre-norm self-attention blocks
+(``"transformer"``). Few, large ops: at batch 1 the cost is the number of kernel calls.
 Within an architecture the FAR is sized so its trainable-parameter count matches FVS's within 2 %
 (:func:`steering_specs` solves the FAR's hidden / feed-forward width).
 
@@ -69,8 +69,8 @@ __all__ = [
     "ARCHS", "KINDS", "PARITY_TOLERANCE", "FinalActionResidual", "FlowVelocitySteering", "ImitationWeights",
     "SteeredRollout", "SteeringHook", "SteeringSpec", "bridge_loss", "bridge_target", "build_steering",
     "correction_penalty", "count_params", "difficulty_reference", "difficulty_weight", "far_sample",
-    "fvs_sample", "load_steering", "no_regression_loss", "n_trainable", "remaining_time", "residual_target",
-    "save_steering", "steering_objective", "steering_specs", "trajectory_error",
+    "final_state", "fvs_sample", "load_steering", "no_regression_loss", "n_trainable", "remaining_time",
+    "residual_target", "save_steering", "steering_objective", "steering_specs", "trajectory_error",
 ]
 
 
@@ -140,9 +140,9 @@ class _SelfBlock(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         n, length, d = x.shape
-        q, k, v = (t.view(n, length, self.heads, d // self.heads).transpose(1, 2)
-                   for t in self.qkv(self.norm_att(x)).chunk(3, -1))
-        att = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, length, d)
+        qkv = self.qkv(self.norm_att(x)).view(n, length, 3, self.heads, d // self.heads)
+        qkv = qkv.permute(2, 0, 3, 1, 4)  # [3, N, heads, 64, d / heads]
+        att = F.scaled_dot_product_attention(*qkv.unbind(0)).transpose(1, 2).reshape(n, length, d)
         x = x + self.out(att)
         return x + self.mlp(self.norm_mlp(x))
 
@@ -175,19 +175,29 @@ class FlowVelocitySteering(nn.Module):
         self.spec = spec
         freqs = math.pi * 2.0 ** torch.arange(spec.n_fourier, dtype=torch.float32) / 2
         self.register_buffer("time_freqs", freqs, persistent=False)
-        self.in_state = nn.Linear(2 * ACTION_DIM, spec.width)  # x_k, v_k per waypoint
+        self.in_token = nn.Linear(2 * ACTION_DIM + spec.hidden_dim, spec.width)  # [x_k, v_k, h_k]
         self.in_time = nn.Linear(1 + 2 * spec.n_fourier, spec.width, bias=False)  # Fourier features of tau
-        self.in_hidden = nn.Linear(spec.hidden_dim, spec.width, bias=False)
         self.step = nn.Embedding(spec.n_steps, spec.width)
         self.body = _body(spec)
         self.out = _zero_out(spec.out_width)
+        self._time_cache: dict[tuple, Tensor] = {}  # Fourier features per flow time (constants)
+
+    def _time_features(self, tau: Tensor | float, like: Tensor) -> Tensor:
+        """[1 or N, 1 + 2F] Fourier features of tau; a scalar tau's are computed once and reused."""
+        tau = torch.as_tensor(tau, dtype=like.dtype, device=like.device)
+        if tau.numel() != 1:
+            return fourier_features(tau.reshape(-1), self.time_freqs)
+        key = (float(tau), like.dtype, like.device)
+        feats = self._time_cache.get(key)
+        if feats is None:
+            feats = self._time_cache[key] = fourier_features(tau.reshape(1), self.time_freqs.to(like.dtype))
+        return feats
 
     def forward(self, x: Tensor, v: Tensor, h: Tensor, tau: Tensor | float, k: int) -> Tensor:
         if not 0 <= k < self.spec.n_steps:
             raise ValueError(f"step index {k} is outside the {self.spec.n_steps} Euler steps of this FVS")
-        tau = torch.as_tensor(tau, dtype=x.dtype, device=x.device).reshape(-1, 1)  # one or one per row
-        per_step = self.in_time(fourier_features(tau[:, 0], self.time_freqs)) + self.step.weight[k]
-        tok = self.in_state(torch.cat((x, v), -1)) + self.in_hidden(h) + per_step.unsqueeze(1)
+        per_step = self.in_time(self._time_features(tau, x)) + self.step.weight[k]  # [1 or N, width]
+        tok = self.in_token(torch.cat((x, v, h), -1)) + per_step.unsqueeze(1)
         return self.out(self.body(tok))
 
 
@@ -199,13 +209,12 @@ class FinalActionResidual(nn.Module):
         if spec.kind != "far":
             raise ValueError(f"FinalActionResidual needs a kind='far' spec, got {spec.kind!r}")
         self.spec = spec
-        self.in_scalar = nn.Linear(ACTION_DIM, spec.width)
-        self.in_hidden = nn.Linear(spec.hidden_dim, spec.width, bias=False)
+        self.in_token = nn.Linear(ACTION_DIM + spec.hidden_dim, spec.width)  # [x_K, h_final] per waypoint
         self.body = _body(spec)
         self.out = _zero_out(spec.out_width)
 
     def forward(self, x_final: Tensor, h_final: Tensor) -> Tensor:
-        tok = self.in_scalar(x_final) + self.in_hidden(h_final)
+        tok = self.in_token(torch.cat((x_final, h_final), -1))
         return self.spec.bound * torch.tanh(self.out(self.body(tok)))
 
     def correct(self, x_final: Tensor, h_final: Tensor) -> Tensor:
@@ -295,11 +304,31 @@ def fvs_sample(expert: ActionExpert, fvs: FlowVelocitySteering, context: Tensor 
     return SteeredRollout(result, torch.stack(hook.raw) if record else None)
 
 
+class _LastHidden:
+    """A correction hook that corrects nothing (dv = 0: the rollout stays the plain SFT one bit for bit)
+    and keeps the expert's hidden states of the last Euler step, without stacking every step's."""
+
+    def __init__(self):
+        self.hidden: Tensor | None = None
+
+    def __call__(self, x: Tensor, v: Tensor, h: Tensor, tau: Tensor, k: int) -> Tensor:
+        self.hidden = h
+        return torch.zeros_like(v)
+
+
+def final_state(expert: ActionExpert, context: Tensor | ContextMemory, noise: Tensor, *,
+                steps: int | None = None) -> tuple[Tensor, Tensor]:
+    """(x_K, h_final) of the frozen SFT rollout from `noise`: the final-action residual's inputs."""
+    hook = _LastHidden()
+    x_final = euler_sample(expert, context, noise, steps=steps, correction=hook, expert_grad=False).actions
+    return x_final, hook.hidden
+
+
 def far_sample(expert: ActionExpert, far: FinalActionResidual, context: Tensor | ContextMemory,
-               noise: Tensor, *, steps: int | None = None) -> tuple[Tensor, SampleResult]:
-    """(corrected final actions x_K + delta, the unchanged SFT rollout with its stacks)."""
-    result = euler_sample(expert, context, noise, steps=steps, return_all=True, expert_grad=False)
-    return far.correct(result.actions, result.hidden[-1]), result
+               noise: Tensor, *, steps: int | None = None) -> tuple[Tensor, Tensor]:
+    """(corrected final actions x_K + delta, the unchanged SFT rollout's x_K)."""
+    x_final, h_final = final_state(expert, context, noise, steps=steps)
+    return far.correct(x_final, h_final), x_final
 
 
 # ------------------------------------------------------------------------------------------ objective

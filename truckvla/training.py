@@ -6,9 +6,10 @@
   per-epoch permutations seeded by (seed, epoch), and its noise and flow times from (seed, s). A run
   is therefore a pure function of (config, data, initial weights, thread count), and resuming at
   step s replays exactly what an uninterrupted run would have done;
-* validation: ADE@6.4s (scenario-equal mean, metres) of one K-step Euler rollout per window from
-  fixed seeded noise (``cfg.val_seed``: the same noise for every model), decoded with D from the
-  window's v0; plus the flow-matching loss at fixed seeded (eps, tau). Run at step 0, every
+* validation: ADE@6.4s (scenario-equal mean, metres) of ``cfg.val_samples`` K-step Euler rollouts
+  per window (errors averaged) from fixed seeded noise (``cfg.val_seed``: the same noise for every
+  model, ``torch.randn(N, samples, 64, 2)`` in window order), decoded with D from the window's v0;
+  plus the flow-matching loss at fixed seeded (eps, tau). Run at step 0, every
   ``val_every`` steps and at the end; the best checkpoint is the lowest validation ADE (ties: the
   earlier), so selection never sees test data. With ``cfg.ema_decay > 0`` the validated and kept
   weights are an exponential moving average of the trained ones;
