@@ -20,9 +20,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/dvc config --local core.analytics false
 	touch $(STAMP)
 
+JOBS ?= 2  # sweep members run side by side, one torch thread each (dvc repro alone runs them in turn)
+DVC := env PATH="$(abspath $(BIN)):$$PATH" $(abspath $(BIN))/dvc
+
 study: $(STAMP)
-	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
-	@echo "Study artifacts are under data/ (ingest report: data/windows/ingest_report.json)."
+	$(DVC) repro eval
+	$(DVC) stage list --name-only | grep '^sweep@' | \
+	  xargs -P $(JOBS) -n 1 $(DVC) --wait-for-lock repro --single-item --quiet
+	$(DVC) repro
+	@echo "Report: data/report/report.md (tables, figures and the paper-vs-this-run claims)."
+	@echo "MLflow UI: $(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath .)/mlflow.db --host 127.0.0.1"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

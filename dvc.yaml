@@ -137,3 +137,91 @@ stages:
       - data/models/fvs-transformer
       - data/models/far-mlp
       - data/models/far-transformer
+
+  sweep:                   # data efficiency: SFT from Base on each budget subset, scored on test
+    matrix:
+      source: ${split.sources}
+      budget: ${split.budgets}
+      draw:                # range(split.draws)
+        - 0
+        - 1
+        - 2
+    cmd: python -m stages.sweep ${item.source} ${item.budget} ${item.draw}
+    deps:
+      - stages/sweep.py
+      - stages/sweep_member.py
+      - stages/runs.py
+      - stages/tracking.py
+      - truckvla/expert.py
+      - truckvla/flow.py
+      - truckvla/training.py
+      - truckvla/datasets.py
+      - truckvla/evaluation.py
+      - truckvla/metrics.py
+      - truckvla/actions.py
+      - data/windows/windows.parquet
+      - data/splits
+      - data/cache
+      - data/models/base
+    params:
+      - profile
+      - profiles.${profile}
+      - split
+      - expert
+      - sft
+      - eval
+    outs:
+      - data/sweep/${item.source}-${item.budget}-${item.draw}
+
+  eval:
+    cmd: python -m stages.eval
+    deps:
+      - stages/eval.py
+      - stages/runs.py
+      - truckvla/evaluation.py
+      - truckvla/metrics.py
+      - truckvla/baselines.py
+      - truckvla/steering.py
+      - truckvla/expert.py
+      - truckvla/flow.py
+      - truckvla/actions.py
+      - data/windows/windows.parquet
+      - data/splits
+      - data/cache
+      - data/models/base
+      - data/models/sft-targeted
+      - data/models/sft-general
+      - data/models/sft-general-targeted
+      - data/models/fvs-mlp
+      - data/models/fvs-transformer
+      - data/models/far-mlp
+      - data/models/far-transformer
+    params:
+      - profile
+      - profiles.${profile}
+      - expert
+      - fvs.alpha
+      - eval
+    outs:
+      - data/eval/per_window.parquet
+      - data/eval/per_scenario.parquet
+      - data/eval/trajectories.safetensors
+    metrics:
+      - data/eval/metrics.json
+
+  report:
+    cmd: python -m stages.report
+    deps:
+      - stages/report.py
+      - stages/report_figures.py
+      - truckvla/evaluation.py
+      - data/eval
+      - data/sweep
+      - data/windows
+      - data/splits
+    params:
+      - profile
+      - profiles.${profile}
+      - report
+    outs:
+      - data/report

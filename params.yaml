@@ -159,6 +159,51 @@ fvs:                     # Stage II on the frozen sft-targeted expert: FVS and t
     val_seed: 12345
     threads: 1           # small per-step ops: 1 thread is fast and robust on a busy CPU; 0 = one per core
 
+eval:                    # the paper's test protocol on the test corpus (DESIGN.md section 8)
+  windows_per_scenario: 4   # every test scenario contributes exactly this many windows (1 Hz, spread over its drive)
+  seeds:                 # inference-noise seeds: mean +- sample std over them; a seed's noise is shared by all methods
+    - 0
+    - 1
+    - 2
+    - 3
+    - 4
+  candidates: 16         # K_cand of the oracle best-of metrics; K_cand = 1 is candidate 0 of the same noise
+  workers: 0             # processes of one torch thread each (results do not depend on it); 0 = one per core
+
+report:                  # data/report/: tables, the data-sweep figure, consistency, the claims table
+  qualitative_windows: 4 # test windows drawn in the qualitative figure
+  paper:                 # the paper's headline numbers, % reductions from its Table I (reference values)
+    sft_vs_base_ade_pct: 55.8    # Targeted SFT vs Base, ADE@6.4s: 2.636 -> 1.165 m ("approximately 56 %")
+    sft_vs_base_fde_pct: 56.0    # ... FDE@6.4s: 7.183 -> 3.159 m
+    fvs_vs_sft_ade_pct: 13.9     # FVS (Transformer) vs Targeted SFT, ADE@6.4s: 1.165 -> 1.0035 m
+    fvs_vs_sft_fde_pct: 16.5     # ... FDE@6.4s: 3.159 -> 2.638 m
+    fvs_vs_far_mlp_ade_pct: 11.4         # FVS vs final-action residual, MLP: 1.1362 -> 1.0065 m
+    fvs_vs_far_transformer_ade_pct: 11.0 # ... Transformer: 1.1276 -> 1.0035 m
+    targeted_vs_general_pct:     # lower ADE@6.4s of targeted vs general supervision at matched budgets
+      - 19.0
+      - 26.0
+    targeted_vs_large_general_pct: 9.5   # Targeted SFT vs General SFT on ~65x the scenarios: 1.287 -> 1.165 m
+    general_corpus_ratio: 65.0   # the paper's general corpus vs its targeted one (14,891 vs 229 scenarios)
+
+orchestration:           # Prefect flows over the DVC stages (pipeline/flows.py, pipeline/retrain.py)
+  task_runner: threads   # threads | dask: where stage tasks run (independent ones, e.g. the sweep, at once)
+  max_workers: 2         # threads runner: stage tasks running at once
+  dask:
+    address: ""          # scheduler of an existing Dask cluster (tcp://host:8786); empty = a LocalCluster
+    n_workers: 2         # LocalCluster worker processes (one stage task each)
+  retries: 2             # extra attempts of a failed stage task
+  retry_delay_s: 10.0    # backoff: the n-th retry waits retry_delay_s * 2^(n-1) seconds
+  log_dir: data/logs     # one log per stage task (dvc's stdout and stderr, every attempt)
+  retrain:
+    drop_dir: data/incoming          # new logs arrive as <drop_dir>/<corpus>/*.mcap (car, targeted, general)
+    accepted_dir: data/retrain       # accepted logs, read by ingest as extra logs of their corpus
+    quarantine_dir: data/quarantine  # logs that failed checks, each with <name>.reason.json
+    cron: "0 3 * * *"                # schedule of the served retraining deployment
+    timezone: UTC                    # time zone of the cron schedule
+  registry:
+    model_name: truckvla-fvs  # MLflow registered model of the study's FVS policy
+    alias: champion           # moved to a new version only when it beats the current one on ADE@6.4s
+
 profiles:
   smoke:                 # the test suite's end-to-end profile: a few minutes
     synth:
@@ -167,19 +212,19 @@ profiles:
         construction: 2
         accident: 2
         general: 4
-      targeted:
-        accident: 4
-        construction: 4
+      targeted:          # 10 train scenarios per source, so the sweep's budgets 2 and 10 both run
+        accident: 7
+        construction: 7
       general:
-        general: 8
+        general: 14
       test:
         accident: 2
         construction: 2
     split:
       val_fraction: 0.25
-      budgets:
+      budgets:           # a subset of the base budgets (dvc.yaml's sweep matrix); 100 and 200 are skipped
         - 2
-        - 4
+        - 10
     expert:
       d_model: 64
     base:
@@ -209,6 +254,8 @@ profiles:
         val_every: 12
         val_max_windows: 0
         val_samples: 4
+    eval:
+      windows_per_scenario: 3
   default: {}
   paper:                 # the paper's scenario counts (needs a large machine)
     synth:

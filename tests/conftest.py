@@ -17,6 +17,17 @@ def mlflow_store(tmp_path_factory) -> str:
     return uri
 
 
+@pytest.fixture
+def one_torch_thread():
+    """Tiny models: one torch thread is fastest, and robust when the two cores are shared."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 SMOKE_SFT_EXPERIMENT = "test-sft-stage"  # the MLflow experiment of the shared workspace's base + sft runs
 
 
@@ -65,3 +76,28 @@ def smoke_sft_workspace(smoke_data_workspace, mlflow_store):
         stages.sft.main()
         print(f"base + sft on the smoke profile: {time.perf_counter() - start:.1f} s")
     return root
+
+
+SMOKE_FVS_EXPERIMENT = "test-fvs-stage"  # the MLflow experiment of the shared workspace's four fvs runs
+
+
+@pytest.fixture(scope="session")
+def smoke_fvs_workspace(smoke_sft_workspace, mlflow_store):
+    """The smoke SFT workspace plus the fvs stage's four models (once per session): every model the
+    eval stage reads. Returns (root, the fvs stage's stdout)."""
+    import contextlib
+    import io
+    import time
+
+    import stages.fvs
+
+    root = smoke_sft_workspace
+    out = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
+        mp.chdir(root)
+        mp.setenv("MLFLOW_TRACKING_URI", mlflow_store)
+        mp.setenv("MLFLOW_EXPERIMENT_NAME", SMOKE_FVS_EXPERIMENT)
+        start = time.perf_counter()
+        stages.fvs.main()
+    print(out.getvalue(), f"fvs stage on the smoke profile: {time.perf_counter() - start:.1f} s")
+    return root, out.getvalue()

@@ -6,11 +6,8 @@ stages); the fvs stage runs in-process on a copy of its inputs, tracked in the s
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +25,8 @@ from truckvla.steering import PARITY_TOLERANCE, load_steering
 from truckvla.training import TensorContexts
 
 REPO = Path(__file__).resolve().parents[1]
-EXPERIMENT = "test-fvs-stage"
 FVS, FAR = ("fvs-mlp", "fvs-transformer"), ("far-mlp", "far-transformer")
+SMOKE_FVS_EXPERIMENT = "test-fvs-stage"  # = conftest.SMOKE_FVS_EXPERIMENT
 INPUTS = ("data/windows", "data/splits", "data/cache", "data/models/sft-targeted", "params.yaml")
 
 
@@ -39,20 +36,10 @@ def _copy_inputs(src, dst, parts=INPUTS):
 
 
 @pytest.fixture(scope="module")
-def fvs_workspace(smoke_sft_workspace, tmp_path_factory, mlflow_store):
-    root = tmp_path_factory.mktemp("fvs")
-    (root / "data/models").mkdir(parents=True)
-    _copy_inputs(smoke_sft_workspace, root)
-    out = io.StringIO()
-    start = time.perf_counter()
-    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
-        mp.chdir(root)
-        mp.setenv("MLFLOW_TRACKING_URI", mlflow_store)
-        mp.setenv("MLFLOW_EXPERIMENT_NAME", EXPERIMENT)
-        stages.fvs.main()
-    print(out.getvalue(), f"fvs stage on the smoke profile: {time.perf_counter() - start:.1f} s")
+def fvs_workspace(smoke_fvs_workspace):
+    root, stdout = smoke_fvs_workspace
     metrics = {n: json.loads((root / "data/models" / n / "metrics.json").read_text()) for n in FVS + FAR}
-    return root, metrics, out.getvalue()
+    return root, metrics, stdout
 
 
 def test_fvs_objective_decreases_and_its_val_ade_is_not_worse_than_the_frozen_sft(fvs_workspace):
@@ -115,7 +102,7 @@ def test_each_model_is_a_safetensors_checkpoint_that_reproduces_its_validation(f
 def test_every_model_is_an_mlflow_run_with_params_metrics_and_its_checkpoint(fvs_workspace, mlflow_store):
     _, metrics, _ = fvs_workspace
     client = MlflowClient(tracking_uri=mlflow_store)
-    exp = client.get_experiment_by_name(EXPERIMENT)
+    exp = client.get_experiment_by_name(SMOKE_FVS_EXPERIMENT)
     runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id])}
     assert set(runs) == set(FVS + FAR)
     for name, run in runs.items():

@@ -53,13 +53,7 @@ CTX_DIM = 8
 SIZES = {"mlp": dict(width=16, layers=2), "transformer": dict(width=16, layers=1, heads=2, ffn_width=32)}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread is faster, and immune to a busy shared CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tiny models (tests/conftest.py)
 
 
 def expert(seed: int = 0) -> ActionExpert:

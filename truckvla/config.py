@@ -323,6 +323,117 @@ class FVSConfig:
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    """Stage `eval` (and the sweep members' test score): the paper's test protocol, DESIGN.md section 8."""
+
+    windows_per_scenario: int  # every test scenario contributes exactly this many windows
+    seeds: tuple[int, ...]  # inference-noise seeds; a seed's noise is shared by every method
+    candidates: int  # K_cand of the oracle best-of metrics (K_cand = 1 is candidate 0 of these)
+    workers: int  # processes of one torch thread each (the numbers do not depend on it); 0 = one per core
+
+    def __post_init__(self):
+        _positive("windows_per_scenario", self.windows_per_scenario)
+        if len(self.seeds) < 2 or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds: need >= 2 distinct seeds (for a sample std), got {list(self.seeds)}")
+        if self.candidates < 2:
+            raise ValueError(f"candidates: the oracle needs >= 2 candidates, got {self.candidates}")
+        _non_negative("workers", self.workers)
+
+
+@dataclass(frozen=True)
+class PaperClaims:
+    """The paper's headline numbers the report compares this run with (reference values, not results);
+    every one is a % reduction of the second method's error by the first."""
+
+    sft_vs_base_ade_pct: float  # Targeted SFT vs Base, full-horizon ADE
+    sft_vs_base_fde_pct: float  # ... FDE
+    fvs_vs_sft_ade_pct: float  # FVS (Transformer, the paper's headline FVS) vs Targeted SFT, ADE@6.4s
+    fvs_vs_sft_fde_pct: float  # ... FDE@6.4s
+    fvs_vs_far_mlp_ade_pct: float  # FVS vs the final-action residual, MLP variants, ADE@6.4s
+    fvs_vs_far_transformer_ade_pct: float  # ... Transformer variants
+    targeted_vs_general_pct: tuple[float, ...]  # targeted vs general at matched budgets: [low, high]
+    targeted_vs_large_general_pct: float  # Targeted SFT vs General SFT trained on a much larger corpus
+    general_corpus_ratio: float  # that general corpus over the targeted one, in scenarios
+
+    def __post_init__(self):
+        if len(self.targeted_vs_general_pct) != 2:
+            got = list(self.targeted_vs_general_pct)
+            raise ValueError(f"targeted_vs_general_pct: expected [low, high], got {got}")
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Stage `report`: tables, figures and the paper-vs-this-run claims (data/report/)."""
+
+    qualitative_windows: int  # test windows shown in the qualitative figure
+    paper: PaperClaims
+
+    def __post_init__(self):
+        _positive("qualitative_windows", self.qualitative_windows)
+
+
+@dataclass(frozen=True)
+class DaskConfig:
+    address: str  # scheduler of an existing cluster (tcp://host:8786); empty = start a LocalCluster
+    n_workers: int  # LocalCluster worker processes, one stage task each
+
+    def __post_init__(self):
+        _positive("n_workers", self.n_workers)
+
+
+@dataclass(frozen=True)
+class RetrainConfig:
+    """The scheduled retraining flow (pipeline/retrain.py): where new logs arrive and where they go."""
+
+    drop_dir: str  # new MCAP logs arrive as <drop_dir>/<corpus>/*.mcap, corpus one of car, targeted, general
+    accepted_dir: str  # accepted logs, <accepted_dir>/<corpus>/*.mcap, read by ingest as extra corpus logs
+    quarantine_dir: str  # logs that failed their checks, each beside a <name>.reason.json
+    cron: str  # cron schedule of the served deployment (five fields)
+    timezone: str  # time zone of the cron schedule
+
+    def __post_init__(self):
+        if len(self.cron.split()) != 5:
+            raise ValueError(f"cron: expected five fields (minute hour day month weekday), got {self.cron!r}")
+        dirs = {"drop_dir": self.drop_dir, "accepted_dir": self.accepted_dir,
+                "quarantine_dir": self.quarantine_dir}
+        for name, value in dirs.items():
+            if not value:
+                raise ValueError(f"{name}: must be a directory path, got an empty string")
+        if len(set(dirs.values())) != len(dirs):
+            raise ValueError(f"drop_dir, accepted_dir and quarantine_dir must differ, got {dirs}")
+
+
+@dataclass(frozen=True)
+class RegistryConfig:
+    model_name: str  # MLflow registered model holding the study's FVS policy versions
+    alias: str  # alias of the best version; moved only when a new version beats it on ADE@6.4s
+
+    def __post_init__(self):
+        for name in ("model_name", "alias"):
+            if not getattr(self, name):
+                raise ValueError(f"{name}: must not be empty")
+
+
+@dataclass(frozen=True)
+class OrchestrationConfig:
+    """The Prefect study flow over the DVC stages (pipeline/flows.py) and retraining (pipeline/retrain.py)."""
+
+    task_runner: Literal["threads", "dask"]  # where stage tasks run: a thread pool or a Dask cluster
+    max_workers: int  # threads runner: stage tasks at once
+    dask: DaskConfig
+    retries: int  # extra attempts of a failed stage task
+    retry_delay_s: float  # exponential backoff: the n-th retry waits retry_delay_s * 2^(n-1)
+    log_dir: str  # one log file per stage task
+    retrain: RetrainConfig
+    registry: RegistryConfig
+
+    def __post_init__(self):
+        _positive("max_workers", self.max_workers)
+        _non_negative("retries", self.retries)
+        _non_negative("retry_delay_s", self.retry_delay_s)
+
+
+@dataclass(frozen=True)
 class Params:
     profile: Literal["smoke", "default", "paper"]  # the active profile
     synth: SynthConfig
@@ -333,6 +444,9 @@ class Params:
     base: BaseConfig
     sft: SFTConfig
     fvs: FVSConfig
+    eval: EvalConfig
+    report: ReportConfig
+    orchestration: OrchestrationConfig
 
 
 def load_params(path: str | Path = "params.yaml", profile: str | None = None) -> Params:
@@ -363,9 +477,26 @@ def params_from_dict(raw: Mapping[str, Any], profile: str | None = None, source:
     overrides = profiles.get(active) or {}
     base = {k: v for k, v in raw.items() if k not in ("profile", "profiles")}
     _check_override_keys(overrides, base, f"profiles.{active}", source)
+    _check_sweep_matrix(overrides, base, f"profiles.{active}", source)
     merged = _deep_merge(base, overrides)
     merged["profile"] = active
     return _build(Params, merged, "", source)
+
+
+def _check_sweep_matrix(over: Mapping[str, Any], base: Mapping[str, Any], path: str, source: str) -> None:
+    """dvc.yaml builds the sweep matrix from the base split.sources and split.budgets: a profile may
+    sweep a subset of those budgets (the other members record that they are not in the profile), but
+    not new ones, and not other sources."""
+    split = over.get("split") or {}
+    base_split = base.get("split") or {}
+    if "sources" in split and list(split["sources"]) != list(base_split.get("sources", [])):
+        raise ParamsError(f"{source}: {path}.split.sources: dvc.yaml's sweep matrix is built from the base "
+                          "split.sources, so a profile cannot change them")
+    extra = [b for b in split.get("budgets", []) if b not in base_split.get("budgets", [])]
+    if extra:
+        raise ParamsError(f"{source}: {path}.split.budgets: {extra} are not in the base split.budgets "
+                          f"{base_split.get('budgets')} that dvc.yaml's sweep matrix is built from; "
+                          "use a subset of them")
 
 
 def _check_override_keys(over: Any, base: Any, path: str, source: str) -> None:

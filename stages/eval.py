@@ -1,0 +1,276 @@
+"""DVC stage `eval`: every model on the test corpus with the paper's protocol (truckvla.evaluation).
+
+Methods: CTRV, Base, Targeted / General / General->Targeted SFT, both final-action residuals and
+both FVS variants. Each test scenario contributes `eval.windows_per_scenario` windows (scenarios with
+fewer are left out and listed in metrics.json under protocol.short_scenarios); every seed of
+`eval.seeds` draws one noise tensor shared by all methods; K_cand = 1 is candidate 0 of the
+`eval.candidates` best-of set.
+
+Writes data/eval/:
+  metrics.json          {"protocol": {...}, "methods": {method: {"k1": {metric: {"mean", "std"}},
+                        "k16": {...}}}} (DVC metrics; std is the sample std over seeds)
+  per_window.parquet    one row per (method, seed, window) with every metric
+  per_scenario.parquet  one row per (method, seed, scenario): the scenario means
+  trajectories.safetensors  seed 0, candidate 0 trajectory of every method per window (the report's
+                        qualitative figure), window ids in its metadata
+One MLflow run `eval` holds the aggregates and these files.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from safetensors.torch import save_file
+from tqdm import tqdm
+
+from stages.common import StageError, params, run, workers, write_json
+from stages.runs import MODELS, init_from, load_inputs, peak_rss_mb, split_windows
+from stages.tracking import Tracker, git_commit
+from truckvla.config import Params
+from truckvla.evaluation import (
+    ExpertMethods,
+    balanced_windows,
+    candidate_noise,
+    ctrv_trajectories,
+    over_seeds,
+    scenario_means,
+    seed_means,
+    window_table,
+)
+from truckvla.expert import CheckpointError
+from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
+from truckvla.steering import load_steering
+
+OUT = Path("data/eval")
+SFT_HINT = "the sft stage (dvc repro sft)"
+EXPERTS = {
+    "base": "the base stage (dvc repro base)",
+    "sft-targeted": SFT_HINT,
+    "sft-general": SFT_HINT,
+    "sft-general-targeted": SFT_HINT,
+}  # model -> the stage that trains it
+STEERING = ("far-mlp", "far-transformer", "fvs-mlp", "fvs-transformer")
+METHODS = ("ctrv", *EXPERTS, *STEERING)
+
+
+def load_methods(p: Params, context_dim: int) -> list[ExpertMethods]:
+    """Every learned method, grouped by the frozen expert whose rollout it uses; StageError naming the
+    stage that makes a missing or unfit model."""
+    experts = {
+        name: init_from(MODELS / name, p.expert, context_dim, hint)[0] for name, hint in EXPERTS.items()
+    }
+    steering = {}
+    for name in STEERING:
+        try:
+            steering[name] = load_steering(MODELS / name, stage_hint="the fvs stage (dvc repro fvs)")[0]
+        except CheckpointError as e:
+            raise StageError(str(e)) from None
+    groups = [ExpertMethods(experts[n], plain=n) for n in ("base", "sft-general", "sft-general-targeted")]
+    groups.append(
+        ExpertMethods(
+            experts["sft-targeted"],
+            plain="sft-targeted",
+            residuals={n: steering[n] for n in STEERING if n.startswith("far-")},
+            steered={n: steering[n] for n in STEERING if n.startswith("fvs-")},
+            alpha=p.fvs.alpha,
+        )
+    )
+    return groups
+
+
+def main() -> None:
+    p = params()
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)  # every rollout runs on one thread: the numbers do not depend on the workers
+    try:
+        _main(p)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def test_windows(p: Params, inputs) -> tuple:
+    """The balanced test set and the scenarios left out (StageError when nothing is left)."""
+    cfg = p.eval
+    test, short = balanced_windows(split_windows(inputs, "test", "test"), cfg.windows_per_scenario)
+    if len(test) == 0:
+        raise StageError(
+            f"no test scenario has {cfg.windows_per_scenario} windows: lower "
+            "eval.windows_per_scenario or log longer test drives"
+        )
+    return test, short
+
+
+# A worker's models, inputs and test windows (loaded once per process by _init_worker).
+_WORKER: dict = {}
+
+
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+    p = params()
+    inputs = load_inputs()
+    _WORKER.update(
+        p=p, inputs=inputs, groups=load_methods(p, inputs.cache.dim), test=test_windows(p, inputs)[0]
+    )
+
+
+def _rollout_task(task: tuple[int, int]) -> tuple[int, dict]:
+    """(seed, group index) -> (seed, {method: trajectories [N, G, 64, 3]}) of that group's methods."""
+    seed, index = task
+    w = _WORKER
+    noise = candidate_noise(len(w["test"]), w["p"].eval.candidates, seed)
+    return seed, w["groups"][index].predict(w["test"], w["inputs"].cache, noise)
+
+
+def rollouts(p: Params, n_groups: int) -> dict[int, dict]:
+    """{seed: {method: trajectories}} of every learned method, the (seed, group) tasks spread over
+    eval.workers processes (spawned: the parent may hold an initialised OpenMP pool)."""
+    tasks = [(seed, g) for seed in p.eval.seeds for g in range(n_groups)]
+    out: dict[int, dict] = {seed: {} for seed in p.eval.seeds}
+    bar = tqdm(total=len(tasks), desc="eval", unit="rollout set")
+    n_workers = min(workers(p.eval.workers), len(tasks))
+    if n_workers == 1:
+        _init_worker()
+        results = map(_rollout_task, tasks)
+        for seed, trajectories in results:
+            out[seed].update(trajectories)
+            bar.update()
+    else:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker) as pool:
+            for seed, trajectories in pool.map(_rollout_task, tasks):
+                out[seed].update(trajectories)
+                bar.update()
+    bar.close()
+    return out
+
+
+def _main(p: Params) -> None:
+    cfg = p.eval
+    start = time.perf_counter()
+    inputs = load_inputs()
+    groups = load_methods(p, inputs.cache.dim)  # fail here, naming the stage, before any worker starts
+    test, short = test_windows(p, inputs)
+    for scenario, count in short.items():
+        print(
+            f"warning: test scenario {scenario} has {count} windows < eval.windows_per_scenario="
+            f"{cfg.windows_per_scenario}; left out so every scenario weighs the same"
+        )
+    n_scenarios = len(set(test.scenario_ids))
+    print(
+        f"test: {n_scenarios} scenarios x {cfg.windows_per_scenario} windows, {len(cfg.seeds)} seeds, "
+        f"K_cand 1 and {cfg.candidates}"
+    )
+
+    per_seed: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS}
+    window_rows, scenario_rows, examples = [], [], {}
+    ctrv = ctrv_trajectories(test, cfg.candidates)
+    learned = rollouts(p, len(groups))
+    for seed in cfg.seeds:
+        trajectories = {"ctrv": ctrv, **learned[seed]}
+        for method in METHODS:
+            per_window = window_table(trajectories[method], test)
+            per_seed[method].append(seed_means(per_window, test))
+            window_rows += _rows(method, seed, test, per_window)
+            scenario_rows += _scenario_rows(method, seed, test, per_window)
+            if seed == cfg.seeds[0]:
+                examples[method] = trajectories[method][:, 0].contiguous()
+
+    methods = {}
+    for method in METHODS:
+        stats = over_seeds(per_seed[method])
+        methods[method] = {
+            "k1": {k: stats[k] for k in WINDOW_METRIC_KEYS},
+            f"k{cfg.candidates}": {k: stats[k] for k in ORACLE_METRIC_KEYS},
+        }
+        if method == "ctrv":
+            methods[method]["deterministic"] = True  # no sampling: K_cand > 1 repeats one prediction
+    wall = time.perf_counter() - start
+    payload = {
+        "protocol": {
+            "test_scenarios": n_scenarios,
+            "windows_per_scenario": cfg.windows_per_scenario,
+            "windows": len(test),
+            "seeds": list(cfg.seeds),
+            "candidates": cfg.candidates,
+            "short_scenarios": short,
+            "alpha": p.fvs.alpha,
+        },
+        "methods": methods,
+        "wall_s": round(wall, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+    write(payload, window_rows, scenario_rows, examples, test.window_ids)
+    track(p, payload, inputs.data_tags)
+    for method in METHODS:
+        k1 = methods[method]["k1"]["ade@6.4s"]
+        print(f"{method:22s} ADE@6.4s {k1['mean']:.3f} +- {k1['std']:.3f} m")
+    print(f"eval: {wall:.1f} s")
+
+
+def _rows(method, seed, windows, per_window) -> list[dict]:
+    cols = {k: v.tolist() for k, v in per_window.items()}
+    return [
+        {
+            "method": method,
+            "seed": seed,
+            "window_id": w,
+            "scenario_id": s,
+            "family": f,
+            **{k: cols[k][i] for k in cols},
+        }
+        for i, (w, s, f) in enumerate(
+            zip(windows.window_ids, windows.scenario_ids, windows.families, strict=True)
+        )
+    ]
+
+
+def _scenario_rows(method, seed, windows, per_window) -> list[dict]:
+    means = scenario_means(per_window, windows)
+    family = dict(zip(windows.scenario_ids, windows.families, strict=True))
+    return [
+        {
+            "method": method,
+            "seed": seed,
+            "scenario_id": s,
+            "family": family[s],
+            **{k: means[k][s] for k in means},
+        }
+        for s in sorted(family)
+    ]
+
+
+def write(payload, window_rows, scenario_rows, examples, window_ids) -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    write_json(OUT / "metrics.json", payload)
+    pq.write_table(pa.Table.from_pylist(window_rows), OUT / "per_window.parquet")
+    pq.write_table(pa.Table.from_pylist(scenario_rows), OUT / "per_scenario.parquet")
+    metadata = {"window_ids": json.dumps(window_ids)}
+    save_file(examples, str(OUT / "trajectories.safetensors"), metadata=metadata)
+
+
+def track(p: Params, payload: dict, data_tags: dict) -> None:
+    tracker = Tracker(p.profile)
+    with tracker.start_run(
+        "eval",
+        params={"stage": "eval", "eval": payload["protocol"]},
+        tags={"stage": "eval", **git_commit(), **data_tags},
+    ) as tracked:
+        for method, cells in payload["methods"].items():
+            for k, metrics in cells.items():
+                if isinstance(metrics, dict):
+                    tracked.log_metrics(
+                        {f"{method}/{k}/{m}/{s}": v[s] for m, v in metrics.items() for s in ("mean", "std")},
+                        0,
+                    )
+        tracked.log_artifacts(OUT, "eval")
+
+
+if __name__ == "__main__":
+    run(main)

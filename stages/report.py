@@ -1,0 +1,346 @@
+"""DVC stage `report`: the paper's tables, the data-sweep figure and the claims, from eval and sweep.
+
+Writes data/report/:
+  table1.md/.csv    K_cand = 1 ADE@1/3/6.4s, FDE@6.4s and the oracle best-of-16 minADE/minFDE
+  table2.md/.csv    lateral and longitudinal ADE@6.4s, final heading error
+  data_sweep.png    test ADE@6.4s vs training scenarios (targeted, general; +-1 std over draws)
+  qualitative.png   front camera frame and bird's-eye trajectories of a few test windows
+  consistency.json  per-scenario wins (SFT vs Base, FVS vs SFT) and mean reduction per family
+  claims.json       the paper-vs-this-run claims
+  report.md         all of it in one page
+Every number comes from data/eval/metrics.json, data/eval/per_scenario.parquet and
+data/sweep/*/metrics.json; none is typed by hand (the paper's are params `report.paper`). The report
+is logged to the MLflow run `study`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from stages.common import StageError, params, run, write_json
+from stages.report_figures import write_figures
+from stages.tracking import Tracker, git_commit
+from truckvla.config import PaperClaims
+from truckvla.evaluation import consistency
+
+OUT = Path("data/report")
+EVAL = Path("data/eval")
+SWEEP = Path("data/sweep")
+MANIFEST = Path("data/splits/manifest.json")
+LABELS = {
+    "ctrv": "CTRV",
+    "base": "Base",
+    "sft-targeted": "Targeted Truck-SFT",
+    "sft-general": "General Truck-SFT",
+    "sft-general-targeted": "General→Targeted Truck-SFT",
+    "far-mlp": "Final-Action Residual (MLP)",
+    "far-transformer": "Final-Action Residual (Transformer)",
+    "fvs-mlp": "FVS (MLP)",
+    "fvs-transformer": "FVS (Transformer)",
+}
+TABLE1 = [
+    ("k1", "ade@1s", "ADE@1s"),
+    ("k1", "ade@3s", "ADE@3s"),
+    ("k1", "ade@6.4s", "ADE@6.4s"),
+    ("k1", "fde@6.4s", "FDE@6.4s"),
+    ("oracle", "min_ade@1s", "minADE@1s"),
+    ("oracle", "min_ade@3s", "minADE@3s"),
+    ("oracle", "min_ade@6.4s", "minADE@6.4s"),
+    ("oracle", "min_fde@6.4s", "minFDE@6.4s"),
+]
+TABLE2 = [
+    ("k1", "lat_ade@6.4s", "Lateral ADE@6.4s (m)"),
+    ("k1", "lon_ade@6.4s", "Longitudinal ADE@6.4s (m)"),
+    ("k1", "heading_err_deg", "Heading error (deg)"),
+]
+ADE, FDE = "ade@6.4s", "fde@6.4s"
+
+
+# -------------------------------------------------------------------------------------------- inputs
+
+
+def read_eval() -> dict:
+    path = EVAL / "metrics.json"
+    if not path.is_file():
+        raise StageError(f"{path} not found: run the eval stage first (dvc repro eval)")
+    return json.loads(path.read_text())
+
+
+def read_sweep(root: Path = SWEEP) -> list[dict]:
+    """The sweep members that trained (skipped ones only say why)."""
+    files = sorted(root.glob("*/metrics.json"))
+    if not files:
+        raise StageError(f"no {root}/*/metrics.json: run the sweep stage first (dvc repro sweep)")
+    members = [json.loads(f.read_text()) for f in files]
+    return [m for m in members if "skipped" not in m]
+
+
+def sweep_curves(members: list[dict]) -> dict[str, list[tuple[int, float, float, int]]]:
+    """{source: [(budget, mean over draws, sample std over draws, draws)]} of test ADE@6.4s."""
+    by: dict[tuple[str, int], list[float]] = {}
+    for m in members:
+        by.setdefault((m["source"], m["budget"]), []).append(m["test"][ADE]["mean"])
+    curves: dict[str, list] = {}
+    for (source, budget), values in sorted(by.items()):
+        mean = sum(values) / len(values)
+        std = (
+            math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+            if len(values) > 1
+            else math.nan
+        )
+        curves.setdefault(source, []).append((budget, mean, std, len(values)))
+    return curves
+
+
+# -------------------------------------------------------------------------------------------- tables
+
+
+def _cell(stat: dict | None, deterministic: bool) -> str:
+    if stat is None:
+        return "—"
+    return f"{stat['mean']:.4f}" if deterministic else f"{stat['mean']:.4f} ± {stat['std']:.4f}"
+
+
+def table(metrics: dict, columns: list[tuple[str, str, str]]) -> tuple[str, list[list[str]]]:
+    """(Markdown with the lowest mean per column in bold, CSV rows) for the methods of metrics.json.
+    CTRV is deterministic: one value, and no oracle column (as in the paper)."""
+    oracle = f"k{metrics['protocol']['candidates']}"
+    methods = metrics["methods"]
+    stats = {}
+    for method, cells in methods.items():
+        det = bool(cells.get("deterministic"))
+        stats[method] = [
+            None if (group == "oracle" and det) else cells["k1" if group == "k1" else oracle][key]
+            for group, key, _ in columns
+        ]
+    best = [
+        min((s[i]["mean"] for s in stats.values() if s[i] is not None), default=None)
+        for i in range(len(columns))
+    ]
+    header = ["Method", *(label for *_, label in columns)]
+    md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    rows = [["method", *(f"{key}_{part}" for _, key, _ in columns for part in ("mean", "std"))]]
+    for method, row in stats.items():
+        det = bool(methods[method].get("deterministic"))
+        cells = []
+        for i, stat in enumerate(row):
+            text = _cell(stat, det)
+            cells.append(f"**{text}**" if stat is not None and stat["mean"] == best[i] else text)
+        md.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+        rows.append(
+            [
+                method,
+                *(
+                    f"{v}"
+                    for stat in row
+                    for v in ((stat["mean"], stat["std"]) if stat is not None else ("", ""))
+                ),
+            ]
+        )
+    return "\n".join(md) + "\n", rows
+
+
+def write_table(name: str, md: str, rows: list[list[str]]) -> None:
+    (OUT / f"{name}.md").write_text(md)
+    with (OUT / f"{name}.csv").open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+# -------------------------------------------------------------------------------------------- claims
+
+
+def reduction(new: float, reference: float) -> float:
+    """% by which `new` lowers `reference` (negative: it is higher)."""
+    return 100.0 * (reference - new) / reference
+
+
+# (claim, PaperClaims field or None, method, reference method, metric): "method lowers reference's metric"
+PAIR_CLAIMS = [
+    ("Targeted SFT vs Base: ADE@6.4s reduction (%)", "sft_vs_base_ade_pct", "sft-targeted", "base", ADE),
+    ("Targeted SFT vs Base: FDE@6.4s reduction (%)", "sft_vs_base_fde_pct", "sft-targeted", "base", FDE),
+    ("FVS (Transformer) vs Targeted SFT: ADE@6.4s reduction (%)", "fvs_vs_sft_ade_pct", "fvs-transformer",
+     "sft-targeted", ADE),
+    ("FVS (Transformer) vs Targeted SFT: FDE@6.4s reduction (%)", "fvs_vs_sft_fde_pct", "fvs-transformer",
+     "sft-targeted", FDE),
+    ("FVS (MLP) vs Targeted SFT: ADE@6.4s reduction (%)", None, "fvs-mlp", "sft-targeted", ADE),
+    ("FVS vs final-action residual, MLP: ADE@6.4s reduction (%)", "fvs_vs_far_mlp_ade_pct", "fvs-mlp",
+     "far-mlp", ADE),
+    ("FVS vs final-action residual, Transformer: ADE@6.4s reduction (%)", "fvs_vs_far_transformer_ade_pct",
+     "fvs-transformer", "far-transformer", ADE),
+]
+
+
+def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: PaperClaims) -> list[dict]:
+    """The paper's headline claims, each with this run's value and whether its direction agrees."""
+    k1 = {m: {k: v["mean"] for k, v in cells["k1"].items()} for m, cells in metrics["methods"].items()}
+
+    def row(claim: str, paper_value: float | str, value: float, note: str = "", agrees: bool | None = None):
+        value = round(value, 2)  # a tie at the shown precision is not an improvement
+        return {
+            "claim": claim,
+            "paper": paper_value,
+            "this_run": value,
+            "agrees": bool(value > 0) if agrees is None else agrees,
+            "note": note,
+        }
+
+    out = [
+        row(claim, getattr(paper, ref_key) if ref_key else "—", reduction(k1[new][metric], k1[ref][metric]))
+        for claim, ref_key, new, ref, metric in PAIR_CLAIMS
+    ]
+    targeted = {b: m for b, m, *_ in curves.get("targeted", [])}
+    general = {b: m for b, m, *_ in curves.get("general", [])}
+    matched = sorted(set(targeted) & set(general))
+    if matched:
+        per_budget = {b: reduction(targeted[b], general[b]) for b in matched}
+        low, high = paper.targeted_vs_general_pct
+        out.append(
+            row(
+                "Targeted vs general supervision at matched budgets: ADE@6.4s reduction (%, mean)",
+                f"{low:g}–{high:g}",
+                sum(per_budget.values()) / len(per_budget),
+                note="per budget: " + ", ".join(f"{b} scenarios {v:+.1f} %" for b, v in per_budget.items()),
+                agrees=all(v > 0 for v in per_budget.values()),
+            )
+        )
+    ratio = corpus_sizes["general"] / corpus_sizes["targeted"]
+    out.append(
+        row(
+            "Targeted SFT vs General SFT on a larger general corpus: ADE@6.4s reduction (%)",
+            paper.targeted_vs_large_general_pct,
+            reduction(k1["sft-targeted"][ADE], k1["sft-general"][ADE]),
+            note=f"the general corpus is {ratio:.1f}x the targeted one here "
+            f"(paper: {paper.general_corpus_ratio:g}x)",
+        )
+    )
+    return out
+
+
+def claims_markdown(rows: list[dict]) -> str:
+    md = ["| claim | paper | this run | direction agrees | note |", "|---|---|---|---|---|"]
+    for r in rows:
+        md.append(
+            f"| {r['claim']} | {r['paper']} | {r['this_run']:+.2f} | {'yes' if r['agrees'] else 'no'} "
+            f"| {r['note']} |"
+        )
+    return "\n".join(md) + "\n"
+
+
+# --------------------------------------------------------------------------------------- consistency
+
+
+def scenario_consistency(per_scenario_path: Path) -> dict:
+    """SFT vs Base and each FVS vs SFT on seed-averaged scenario-mean ADE@6.4s."""
+    rows = pq.read_table(per_scenario_path, columns=["method", "scenario_id", "family", ADE]).to_pylist()
+    sums: dict[tuple[str, str], list[float]] = {}
+    families = {}
+    for r in rows:
+        sums.setdefault((r["method"], r["scenario_id"]), []).append(r[ADE])
+        families[r["scenario_id"]] = r["family"]
+    means: dict[str, dict[str, float]] = {}
+    for (method, scenario), values in sums.items():
+        means.setdefault(method, {})[scenario] = sum(values) / len(values)
+    pairs = {
+        "sft-targeted vs base": ("sft-targeted", "base"),
+        "fvs-mlp vs sft-targeted": ("fvs-mlp", "sft-targeted"),
+        "fvs-transformer vs sft-targeted": ("fvs-transformer", "sft-targeted"),
+    }
+    return {name: consistency(means[a], means[b], families) for name, (a, b) in pairs.items()}
+
+
+def consistency_markdown(result: dict) -> str:
+    md = [
+        "| comparison | scenarios won | mean reduction | per family (won / scenarios, mean reduction) |",
+        "|---|---|---|---|",
+    ]
+    for name, c in result.items():
+        fams = "; ".join(
+            f"{f}: {v['wins']}/{v['scenarios']}, {v['mean_reduction_pct']:+.1f} %"
+            for f, v in c["by_family"].items()
+        )
+        md.append(f"| {name} | {c['wins']}/{c['scenarios']} | {c['mean_reduction_pct']:+.1f} % | {fams} |")
+    return "\n".join(md) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------- main
+
+
+def main() -> None:
+    p = params()
+    metrics = read_eval()
+    members = read_sweep()
+    manifest = json.loads(MANIFEST.read_text())
+    corpus_sizes = {c: len(manifest["corpora"][c]["train"]) for c in ("targeted", "general")}
+    OUT.mkdir(parents=True, exist_ok=True)
+    t1, t2 = table(metrics, TABLE1), table(metrics, TABLE2)
+    write_table("table1", *t1)
+    write_table("table2", *t2)
+    curves = sweep_curves(members)
+    claim_rows = claims(metrics, curves, corpus_sizes, p.report.paper)
+    write_json(OUT / "claims.json", {"claims": claim_rows})
+    cons = scenario_consistency(EVAL / "per_scenario.parquet")
+    write_json(OUT / "consistency.json", cons)
+    write_figures(OUT, metrics, curves, corpus_sizes, p.report.qualitative_windows)
+    (OUT / "report.md").write_text(
+        report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
+    )
+    with Tracker(p.profile).start_run(
+        "study", params={"stage": "report", "profile": p.profile}, tags={"stage": "report", **git_commit()}
+    ) as tracked:
+        tracked.log_metrics({f"claim/{i}": r["this_run"] for i, r in enumerate(claim_rows)}, 0)
+        tracked.log_artifacts(OUT, "report")
+    print(f"report: {OUT / 'report.md'}")
+
+
+def report_markdown(profile, metrics, t1, t2, claim_rows, cons, curves) -> str:
+    proto = metrics["protocol"]
+    sweep_md = [
+        "| source | budget (scenarios) | test ADE@6.4s, mean over draws | std over draws | draws |",
+        "|---|---|---|---|---|",
+    ]
+    for source, points in curves.items():
+        sweep_md += [f"| {source} | {b} | {m:.4f} | {s:.4f} | {n} |" for b, m, s, n in points]
+    short = proto["short_scenarios"]
+    short_note = (
+        "Left out for having fewer windows than the per-scenario count: "
+        + ", ".join(f"{s} ({n})" for s, n in short.items())
+        + ".\n"
+        if short
+        else ""
+    )
+    return f"""# truckvla study report (profile `{profile}`)
+
+Test protocol: {proto["test_scenarios"]} test scenarios × {proto["windows_per_scenario"]} windows
+({proto["windows"]} windows), inference-noise seeds {proto["seeds"]} shared by every method; mean ± sample
+std over seeds; K_cand = 1 and oracle best-of-{proto["candidates"]}. {short_note}
+## Paper vs this run
+
+{claims_markdown(claim_rows)}
+## Table I: trajectory error (m)
+
+{t1}
+## Table II: geometry (K_cand = 1, 6.4 s)
+
+{t2}
+## Data efficiency
+
+![data sweep](data_sweep.png)
+
+{chr(10).join(sweep_md)}
+
+## Per-scenario consistency (seed-averaged scenario-mean ADE@6.4s)
+
+{consistency_markdown(cons)}
+## Qualitative examples
+
+![qualitative](qualitative.png)
+"""
+
+
+if __name__ == "__main__":
+    run(main)

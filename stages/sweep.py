@@ -1,0 +1,98 @@
+"""DVC stage `sweep` (a matrix): one data-efficiency member per (source, budget, draw).
+
+  python -m stages.sweep SOURCE BUDGET DRAW
+
+trains SFT from Base on draw DRAW of the BUDGET-scenario subset of SOURCE's train split (the split
+manifest's budgets), with the profile's common update budget `sft.train` unchanged and selection on
+SOURCE's val split, then scores the selected weights on the test corpus with the eval protocol's
+windows and seeds at K_cand = 1. Writes data/sweep/SOURCE-BUDGET-DRAW/ (model + metrics.json with the
+training summary and "test": {metric: {"mean", "std"}}). One MLflow run per member, nested under the
+sweep's parent run (explicit parent id, created once by whichever member comes first).
+
+dvc.yaml builds the matrix from the base split.sources and split.budgets; a profile may sweep a subset
+of those budgets, and a member outside the active profile only records that it was skipped. Members
+are independent: `make study` and the Prefect study flow run them side by side, one torch thread each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import hashlib
+import json
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+from stages.common import StageError, params, run, write_json
+from truckvla.config import Params
+
+OUT = Path("data/sweep")
+
+
+def member_name(source: str, budget: int, draw: int) -> str:
+    return f"{source}-{budget}-{draw}"
+
+
+def skip_reason(p: Params, source: str, budget: int, draw: int) -> str | None:
+    """Why this member is not part of the active profile's sweep, or None if it is."""
+    if source not in p.split.sources:
+        raise StageError(f"sweep source {source!r} is not in split.sources {list(p.split.sources)}")
+    if budget not in p.split.budgets:
+        return f"budget {budget} is not in split.budgets {list(p.split.budgets)} of profile {p.profile}"
+    if not 0 <= draw < p.split.draws:
+        return f"draw {draw} is outside split.draws = {p.split.draws} of profile {p.profile}"
+    return None
+
+
+def sweep_key(p: Params, data_hash: str) -> str:
+    """Identifies one sweep: same params and data -> the same parent run."""
+    spec = {
+        "profile": p.profile,
+        "split": asdict(p.split),
+        "expert": asdict(p.expert),
+        "train": asdict(p.sft.train),
+        "eval": asdict(p.eval),
+        "data": data_hash,
+    }
+    return hashlib.md5(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def parent_run_id(tracker, key: str, params: dict) -> str:
+    """The sweep's parent run, created by the first member; a file lock keeps two members started
+    together on this machine from both creating it."""
+    lock = Path(tempfile.gettempdir()) / f"truckvla-sweep-{key}.lock"
+    with lock.open("w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        found = tracker.runs(f"tags.`sweep.key` = '{key}' and tags.stage = 'sweep-parent'")
+        if found:
+            return found[0].info.run_id
+        parent = tracker.start_run("sweep", params=params, tags={"stage": "sweep-parent", "sweep.key": key})
+        parent.client.set_terminated(parent.run_id, status="FINISHED")
+        return parent.run_id
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("source")
+    ap.add_argument("budget", type=int)
+    ap.add_argument("draw", type=int)
+    args = ap.parse_args()
+    p = params()
+    out_dir = OUT / member_name(args.source, args.budget, args.draw)
+    reason = skip_reason(p, args.source, args.budget, args.draw)
+    if reason:
+        write_json(
+            out_dir / "metrics.json",
+            {"source": args.source, "budget": args.budget, "draw": args.draw, "skipped": reason},
+        )
+        print(f"sweep {out_dir.name}: skipped ({reason})")
+        return
+    # Imported only for members that train: a skipped member finishes in well under a second.
+    from stages.sweep_member import train_member
+
+    train_member(p, args.source, args.budget, args.draw, out_dir)
+
+
+if __name__ == "__main__":
+    run(main)

@@ -1,0 +1,88 @@
+"""One trained member of the data-efficiency sweep (see stages.sweep, which decides whether it runs)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from stages.common import StageError, write_json
+from stages.eval import EXPERTS
+from stages.runs import METRICS_FILE, MODELS, init_from, load_inputs, split_windows, train_model
+from stages.sweep import parent_run_id, sweep_key
+from stages.tracking import TrackedRun, Tracker
+from truckvla.config import Params
+from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores
+
+
+def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) -> dict:
+    start = time.perf_counter()
+    inputs = load_inputs()
+    try:
+        scenarios = inputs.manifest["budgets"][source][str(budget)][draw]
+    except (KeyError, IndexError):
+        raise StageError(
+            f"the split manifest has no budget subset {source}/{budget}/draw {draw}: re-run "
+            "the split stage (dvc repro split)"
+        ) from None
+    test, _short = balanced_windows(split_windows(inputs, "test", "test"), p.eval.windows_per_scenario)
+    tracker = Tracker(p.profile)
+    key = sweep_key(p, inputs.data_tags["data.hash"])
+    parent = parent_run_id(
+        tracker,
+        key,
+        {
+            "profile": p.profile,
+            "sources": list(p.split.sources),
+            "budgets": list(p.split.budgets),
+            "draws": p.split.draws,
+        },
+    )
+    name = f"sweep-{out_dir.name}"
+    expert, init_id = init_from(MODELS / "base", p.expert, inputs.cache.dim, EXPERTS["base"])
+    summary = train_model(
+        name,
+        stage="sweep",
+        params=p,
+        train_cfg=p.sft.train,
+        expert=expert,
+        init=init_id,
+        train=split_windows(inputs, source, "train", scenario_ids=scenarios),
+        val=split_windows(inputs, source, "val"),
+        inputs=inputs,
+        tracker=tracker,
+        parent_run_id=parent,
+        out_dir=out_dir,
+    )
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(p.sft.train.threads or threads_before)
+    try:
+        test_scores = k1_scores(ExpertMethods(expert, plain=name), test, inputs.cache, p.eval.seeds)[name]
+    finally:
+        torch.set_num_threads(threads_before)
+    summary.update(
+        source=source,
+        budget=budget,
+        draw=draw,
+        scenarios=scenarios,
+        sweep_key=key,
+        parent_run_id=parent,
+        test=test_scores,
+        test_windows=len(test),
+        member_wall_s=round(time.perf_counter() - start, 2),
+    )
+    write_json(out_dir / METRICS_FILE, summary)
+    tracked = TrackedRun(tracker.client, summary["mlflow_run_id"])
+    tracked.log_metrics(
+        {f"test/{k}/{s}": v[s] for k, v in test_scores.items() for s in ("mean", "std")}, p.sft.train.steps
+    )
+    tracked.set_tags({"sweep.source": source, "sweep.budget": str(budget), "sweep.draw": str(draw)})
+    tracked.flush()
+    ade = test_scores["ade@6.4s"]
+    print(
+        f"sweep {out_dir.name}: test ADE@6.4s {ade['mean']:.3f} +- {ade['std']:.3f} m "
+        f"({summary['member_wall_s']} s)"
+    )
+    return json.loads((out_dir / METRICS_FILE).read_text())

@@ -1,0 +1,231 @@
+"""The eval, sweep and report stages on the smoke profile's real models (run in-process in a copy of
+the session's smoke workspace): every metrics cell, the balanced test set, the sweep member's MLflow
+nesting, and a report whose numbers follow metrics.json."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import shutil
+import sys
+
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from mlflow.tracking import MlflowClient
+
+import stages.eval
+import stages.report
+import stages.sweep
+from stages.common import StageError
+from truckvla.config import load_params
+from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
+
+EXPERIMENT = "test-eval-stage"
+PARTS = ("data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
+MEMBERS = (
+    ("targeted", 2, 0),
+    ("general", 2, 0),
+    ("targeted", 10, 0),
+    ("general", 10, 0),
+    ("general", 100, 1),
+)
+
+
+def copy_workspace(src, dst, skip=()):
+    for part in PARTS:
+        if (src / part).is_dir():
+            shutil.copytree(src / part, dst / part, ignore=shutil.ignore_patterns(*skip))
+        else:
+            shutil.copy(src / part, dst / part)
+
+
+def set_params(root, **sections):
+    raw = yaml.safe_load((root / "params.yaml").read_text())
+    for section, values in sections.items():
+        raw["profiles"]["smoke"].setdefault(section, {}).update(values)
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+
+
+def run_stage(root, monkeypatch, mlflow_store, main, argv=("stage",)):
+    monkeypatch.chdir(root)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_store)
+    monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", EXPERIMENT)
+    monkeypatch.setattr(sys, "argv", list(argv))
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        main()
+    return out.getvalue()
+
+
+@pytest.fixture(scope="module")
+def study(smoke_fvs_workspace, tmp_path_factory, mlflow_store):
+    """eval, five sweep members (one skipped: budget 100 is not in the smoke profile) and report."""
+    root = tmp_path_factory.mktemp("study")
+    copy_workspace(smoke_fvs_workspace[0], root)
+    with pytest.MonkeyPatch.context() as mp:
+        logs = {"eval": run_stage(root, mp, mlflow_store, stages.eval.main)}
+        for source, budget, draw in MEMBERS:
+            argv = ("sweep", source, str(budget), str(draw))
+            logs[argv] = run_stage(root, mp, mlflow_store, stages.sweep.main, argv)
+        logs["report"] = run_stage(root, mp, mlflow_store, stages.report.main)
+    return root, logs
+
+
+def test_metrics_json_holds_every_method_metric_and_k_cand_cell_with_finite_values(study):
+    root, _ = study
+    metrics = json.loads((root / "data/eval/metrics.json").read_text())
+    assert set(metrics["methods"]) == set(stages.eval.METHODS)
+    for method, cells in metrics["methods"].items():
+        assert set(cells["k1"]) == set(WINDOW_METRIC_KEYS) and set(cells["k16"]) == set(ORACLE_METRIC_KEYS)
+        for key, stat in {**cells["k1"], **cells["k16"]}.items():
+            assert math.isfinite(stat["mean"]) and math.isfinite(stat["std"]) and stat["std"] >= 0, (
+                method,
+                key,
+            )
+        if method != "ctrv":
+            assert cells["k1"]["ade@6.4s"]["std"] > 0  # the seeds really change the noise
+        # the oracle best-of-16 cannot be worse than its own candidate 0
+        assert cells["k16"]["min_ade@6.4s"]["mean"] <= cells["k1"]["ade@6.4s"]["mean"] + 1e-9
+    proto = metrics["protocol"]
+    assert proto["short_scenarios"] == {} and proto["windows"] == proto["test_scenarios"] * 3
+
+
+def test_per_window_and_per_scenario_tables_cover_every_method_seed_and_window(study):
+    root, _ = study
+    metrics = json.loads((root / "data/eval/metrics.json").read_text())
+    proto, n_methods = metrics["protocol"], len(stages.eval.METHODS)
+    windows = pq.read_table(root / "data/eval/per_window.parquet")
+    assert windows.num_rows == n_methods * len(proto["seeds"]) * proto["windows"]
+    scenarios = pq.read_table(root / "data/eval/per_scenario.parquet")
+    assert scenarios.num_rows == n_methods * len(proto["seeds"]) * proto["test_scenarios"]
+    assert set(WINDOW_METRIC_KEYS) <= set(windows.column_names)
+
+
+def test_the_worker_count_does_not_change_the_numbers(study, tmp_path, monkeypatch, mlflow_store):
+    root, _ = study
+    copy_workspace(root, tmp_path)
+    set_params(tmp_path, eval={"workers": 1})
+    run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
+    one = json.loads((tmp_path / "data/eval/metrics.json").read_text())["methods"]
+    assert one == json.loads((root / "data/eval/metrics.json").read_text())["methods"]
+
+
+def test_a_short_test_scenario_is_reported_and_left_out(study, tmp_path, monkeypatch, mlflow_store):
+    root, _ = study
+    copy_workspace(root, tmp_path)
+    table = pq.read_table(tmp_path / "data/windows/windows.parquet")
+    ids = table.column("window_id").to_pylist()
+    victim = next(i for i in ids if i.startswith("test-"))
+    scenario = victim.rpartition("@")[0]
+    keep = [i != victim for i in ids]
+    pq.write_table(table.filter(keep), tmp_path / "data/windows/windows.parquet")
+    out = run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
+    proto = json.loads((tmp_path / "data/eval/metrics.json").read_text())["protocol"]
+    assert proto["short_scenarios"] == {scenario: 2}
+    assert f"test scenario {scenario} has 2 windows" in out
+    assert (
+        proto["test_scenarios"]
+        == json.loads((root / "data/eval/metrics.json").read_text())["protocol"]["test_scenarios"] - 1
+    )
+
+
+@pytest.mark.parametrize(
+    ("missing", "stage"), [("fvs-mlp", "dvc repro fvs"), ("sft-general", "dvc repro sft")]
+)
+def test_a_missing_model_names_the_stage_to_run(study, tmp_path, monkeypatch, mlflow_store, missing, stage):
+    copy_workspace(study[0], tmp_path, skip=(missing,))
+    with pytest.raises(StageError, match=stage):
+        run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
+
+
+def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study, mlflow_store):
+    root, logs = study
+    client = MlflowClient(tracking_uri=mlflow_store)
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    runs = client.search_runs([exp.experiment_id], "tags.stage = 'sweep'")
+    parents = client.search_runs([exp.experiment_id], "tags.stage = 'sweep-parent'")
+    assert len(parents) == 1 and len(runs) == 4
+    assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {parents[0].info.run_id}
+    for r in runs:
+        assert "test/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
+    skipped = json.loads((root / "data/sweep/general-100-1/metrics.json").read_text())
+    assert (
+        "not in split.budgets" in skipped["skipped"]
+        and not (root / "data/sweep/general-100-1/model.safetensors").exists()
+    )
+
+
+def test_a_sweep_member_scores_the_same_test_windows_and_noise_as_eval(study):
+    """Budget 10 is the whole smoke targeted train split: same data, budget and seed as sft-targeted,
+    so its K_cand = 1 test score equals the eval stage's for that model."""
+    root, _ = study
+    member = json.loads((root / "data/sweep/targeted-10-0/metrics.json").read_text())
+    metrics = json.loads((root / "data/eval/metrics.json").read_text())
+    manifest = json.loads((root / "data/splits/manifest.json").read_text())
+    assert sorted(member["scenarios"]) == sorted(manifest["corpora"]["targeted"]["train"])
+    assert math.isclose(
+        member["test"]["ade@6.4s"]["mean"],
+        metrics["methods"]["sft-targeted"]["k1"]["ade@6.4s"]["mean"],
+        rel_tol=1e-6,
+    )
+
+
+def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeypatch, mlflow_store):
+    root, _ = study
+    p = load_params(root / "params.yaml")
+    metrics = json.loads((root / "data/eval/metrics.json").read_text())
+    curves = stages.report.sweep_curves(stages.report.read_sweep(root / "data/sweep"))
+    sizes = {"targeted": 10, "general": 10}
+    before = {r["claim"]: r for r in stages.report.claims(metrics, curves, sizes, p.report.paper)}
+    sft = metrics["methods"]["sft-targeted"]["k1"]["ade@6.4s"]["mean"]
+    metrics["methods"]["fvs-transformer"]["k1"]["ade@6.4s"]["mean"] = sft * 1.25  # FVS made worse
+    after = {r["claim"]: r for r in stages.report.claims(metrics, curves, sizes, p.report.paper)}
+    key = "FVS (Transformer) vs Targeted SFT: ADE@6.4s reduction (%)"
+    assert after[key]["this_run"] == -25.0 and after[key]["agrees"] is False
+    assert before[key]["this_run"] != after[key]["this_run"]
+    unchanged = "Targeted SFT vs Base: ADE@6.4s reduction (%)"
+    assert before[unchanged] == after[unchanged]
+
+    # and end to end: the stage's report.md follows an edited metrics.json
+    copy_workspace(root, tmp_path)
+    shutil.copytree(root / "data/eval", tmp_path / "data/eval")
+    shutil.copytree(root / "data/sweep", tmp_path / "data/sweep")
+    (tmp_path / "data/eval/metrics.json").write_text(json.dumps(metrics))
+    run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
+    report = (tmp_path / "data/report/report.md").read_text()
+    assert f"| {key} | 13.9 | -25.00 | no |" in report
+    assert f"| {key} | 13.9 | -25.00 |" not in (root / "data/report/report.md").read_text()
+
+
+def test_tables_bold_the_lowest_mean_per_column(study):
+    root, _ = study
+    metrics = json.loads((root / "data/eval/metrics.json").read_text())
+    md, rows = stages.report.table(metrics, stages.report.TABLE1)
+    ade = {m: c["k1"]["ade@6.4s"]["mean"] for m, c in metrics["methods"].items()}
+    best = min(ade, key=ade.get)
+    line = next(x for x in md.splitlines() if x.startswith(f"| {stages.report.LABELS[best]} |"))
+    assert line.split(" | ")[3].startswith("**")
+    body = [x.split(" | ") for x in md.splitlines()[2:]]
+    for c, (group, key, _) in enumerate(stages.report.TABLE1, start=1):
+        oracle = group == "oracle"
+        means = {m: v["k16" if oracle else "k1"][key]["mean"] for m, v in metrics["methods"].items()
+                 if not (oracle and v.get("deterministic"))}
+        lowest = {stages.report.LABELS[m] for m, v in means.items() if v == min(means.values())}
+        bold = {row[0].strip("| ") for row in body if row[c].strip(" |").startswith("**")}
+        assert bold == lowest, key  # ties are all bold
+    assert len(rows) == 1 + len(metrics["methods"])
+    ctrv = next(x for x in md.splitlines() if x.startswith("| CTRV |"))
+    assert ctrv.count("—") == 4  # deterministic: no oracle columns, as in the paper
+
+
+def test_the_report_is_logged_to_the_study_run(study, mlflow_store):
+    root, logs = study
+    client = MlflowClient(tracking_uri=mlflow_store)
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    (run,) = client.search_runs([exp.experiment_id], "tags.stage = 'report'")[:1]
+    names = {a.path for a in client.list_artifacts(run.info.run_id, "report")}
+    assert {"report/report.md", "report/table1.md", "report/data_sweep.png"} <= names
+    assert "report: data/report/report.md" in logs["report"]
