@@ -28,6 +28,7 @@ stages:
       - profile
       - profiles.${profile}
       - ingest
+      - orchestration.retrain.accepted_dir   # logs the retraining flow accepted join their corpus
     outs:
       - data/windows
 

@@ -27,6 +27,7 @@ from truckvla.logs.windows import LogWindows, Rejection, make_windows
 
 OUT = Path("data/windows")
 IMAGE_SCHEMA = pa.schema([("image_id", pa.string()), ("jpeg", pa.binary())])
+RETRAIN_CORPORA = ("car", "targeted", "general")  # corpora new logs may join (the test corpus is held out)
 
 
 def topic_map(cfg: IngestConfig) -> TopicMap:
@@ -47,13 +48,18 @@ def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[st
 
 
 def main() -> None:
-    cfg = params().ingest
+    study = params()
+    cfg = study.ingest
     jobs, missing = [], []
     for corpus, directory in cfg.sources.items():
         if not Path(directory).is_dir():
             missing.append(f"{corpus}: {directory}")
             continue
         jobs += [(str(p), corpus, cfg) for p in sorted(Path(directory).glob("*.mcap"))]
+    # Logs accepted by the retraining flow (pipeline/retrain.py) join their training corpus, never test.
+    accepted = Path(study.orchestration.retrain.accepted_dir)
+    for corpus in RETRAIN_CORPORA:
+        jobs += [(str(p), corpus, cfg) for p in sorted((accepted / corpus).glob("*.mcap"))]
     if missing:
         raise StageError(f"ingest.sources directories not found ({'; '.join(missing)}): run the synth stage "
                          "(dvc repro synth) or point ingest.sources at your MCAP logs")

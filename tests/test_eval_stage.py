@@ -133,9 +133,10 @@ def test_a_short_test_scenario_is_reported_and_left_out(study, tmp_path, monkeyp
 
 
 @pytest.mark.parametrize(
-    ("missing", "stage"), [("fvs-mlp", "dvc repro fvs"), ("sft-general", "dvc repro sft")]
+    ("missing", "stage"),
+    [("fvs-mlp", "dvc repro fvs"), ("sft-general", "dvc repro sft"), ("efficientnet_lite0-*", "repro embed")],
 )
-def test_a_missing_model_names_the_stage_to_run(study, tmp_path, monkeypatch, mlflow_store, missing, stage):
+def test_a_missing_model_or_cache_names_the_stage(study, tmp_path, monkeypatch, mlflow_store, missing, stage):
     copy_workspace(study[0], tmp_path, skip=(missing,))
     with pytest.raises(StageError, match=stage):
         run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
@@ -211,8 +212,11 @@ def test_tables_bold_the_lowest_mean_per_column(study):
     body = [x.split(" | ") for x in md.splitlines()[2:]]
     for c, (group, key, _) in enumerate(stages.report.TABLE1, start=1):
         oracle = group == "oracle"
-        means = {m: v["k16" if oracle else "k1"][key]["mean"] for m, v in metrics["methods"].items()
-                 if not (oracle and v.get("deterministic"))}
+        means = {
+            m: v["k16" if oracle else "k1"][key]["mean"]
+            for m, v in metrics["methods"].items()
+            if not (oracle and v.get("deterministic"))
+        }
         lowest = {stages.report.LABELS[m] for m, v in means.items() if v == min(means.values())}
         bold = {row[0].strip("| ") for row in body if row[c].strip(" |").startswith("**")}
         assert bold == lowest, key  # ties are all bold

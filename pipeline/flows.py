@@ -1,0 +1,183 @@
+"""The study as a Prefect flow: one task per DVC stage, in the stage graph's order.
+
+  python -m pipeline.flows study [--profile smoke] [--task-runner threads|dask] [--root DIR]
+
+Each task runs `dvc --wait-for-lock repro --single-item <stage>` (pipeline/dvc.py), so DVC decides
+what is stale and the flow leaves the same `dvc.lock` as `dvc repro`. The stages and their order come
+from DVC itself. The members of a matrix stage (the sweep) fan out at once on the task runner (threads,
+or a Dask cluster through prefect-dask; `orchestration` in params.yaml); every other stage runs alone,
+in DAG order, as in `dvc repro` — stages like embed and eval use every core and must not share them.
+Failed tasks are retried with exponential backoff; a failure names the stage and quotes the end of its
+log (`orchestration.log_dir`).
+At the end the study is recorded in MLflow (a `study-flow` run with the eval metrics, dvc.lock and
+the report as artifacts) and its FVS model is registered (pipeline/registry.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import re
+import socket
+import sys
+import time
+from pathlib import Path
+
+from prefect import flow, get_run_logger, task
+from prefect.runtime import task_run
+from prefect.task_runners import ThreadPoolTaskRunner
+from prefect.tasks import exponential_backoff
+
+from pipeline.dvc import StageFailed, repro, stage_graph
+from truckvla.config import PROFILES, OrchestrationConfig, Params, load_params
+
+
+class StudyFailed(RuntimeError):
+    """One or more stages failed; the message holds each failed stage's own message."""
+
+
+def study_params(root: str | Path) -> Params:
+    return load_params(Path(root) / "params.yaml")
+
+
+def set_profile(root: str | Path, profile: str) -> None:
+    """Point params.yaml's `profile:` at `profile` (what `dvc exp run -S profile=...` does), keeping the
+    rest of the file as it is. DVC reads the profile from the file, so the flow has to as well."""
+    path = Path(root) / "params.yaml"
+    text = path.read_text()
+    new, n = re.subn(r"^profile:[^\n#]*", f"profile: {profile}", text, count=1, flags=re.M)
+    if n != 1:
+        raise ValueError(f"{path}: no top-level `profile:` key")
+    if new != text:
+        path.write_text(new)
+
+
+def task_runner(cfg: OrchestrationConfig, kind: str | None = None):
+    """The flow's task runner: a thread pool, or a Dask cluster (an existing scheduler at
+    `dask.address`, else a LocalCluster of `dask.n_workers` single-threaded worker processes)."""
+    kind = kind or cfg.task_runner
+    if kind == "threads":
+        return ThreadPoolTaskRunner(max_workers=cfg.max_workers)
+    from prefect_dask import DaskTaskRunner
+
+    if cfg.dask.address:
+        return DaskTaskRunner(address=cfg.dask.address)
+    return DaskTaskRunner(
+        cluster_class="distributed.LocalCluster",
+        cluster_kwargs={"n_workers": cfg.dask.n_workers, "threads_per_worker": 1, "processes": True,
+                        "dashboard_address": None},
+    )
+
+
+@task(name="dvc-repro", task_run_name="{stage}")
+def repro_stage(root: str, stage: str, log_dir: str, force: bool = False) -> dict:
+    result = repro(root, stage, log_dir, force=force, attempt=task_run.run_count)
+    result["worker"] = f"{socket.gethostname()}:{os.getpid()}"  # a Dask worker process, or the flow's
+    verb = "ran" if result["ran"] else "up to date"
+    get_run_logger().info("stage %s: %s (%.1f s)", stage, verb, result["seconds"])
+    return result
+
+
+@flow(name="truckvla-study")
+def study(root: str = ".", force: list[str] | None = None, record: bool = True) -> dict:
+    """Every stage of `root/dvc.yaml` through DVC; `force` names stages to rerun even if DVC finds them
+    up to date. The stages downstream of a failed one are not run; the others go on. Returns
+    {"stages": {stage: result}, "seconds", "decision"}."""
+    logger = get_run_logger()
+    root = str(Path(root).resolve())
+    params = study_params(root)
+    cfg = params.orchestration
+    graph = stage_graph(root)
+    stage_task = repro_stage.with_options(retries=cfg.retries,
+                                          retry_delay_seconds=exponential_backoff(cfg.retry_delay_s))
+    for group, members in graph.independent_groups().items():
+        logger.info("%s: %d members fan out on the task runner", group, len(members))
+    start = time.perf_counter()
+    results, failures, skipped = {}, [], []
+    for step in graph.steps():
+        ready = [s for s in step if all(u in results for u in graph.upstream[s])]
+        skipped += [s for s in step if s not in ready]
+        futures = {s: stage_task.submit(root, s, cfg.log_dir, force=s in (force or ())) for s in ready}
+        for stage, future in futures.items():
+            future.wait()  # sets the final state (a Dask future's state is otherwise read back from the API)
+            if future.state.is_completed():
+                results[stage] = future.result()
+            else:
+                error = future.result(raise_on_failure=False)
+                failures.append(str(error) if isinstance(error, StageFailed)
+                                else f"stage '{stage}': {error!r}")
+    seconds = round(time.perf_counter() - start, 2)
+    if failures:
+        shown = ", ".join(skipped[:8]) + (f" and {len(skipped) - 8} more" if len(skipped) > 8 else "")
+        note = f"\nnot run because an upstream stage failed: {shown}" if skipped else ""
+        raise StudyFailed("\n".join(failures) + note)
+    logger.info("study: %d stages (%d ran) in %.1f s", len(results),
+                sum(r["ran"] for r in results.values()), seconds)
+    decision = record_study(root, params, results, seconds) if record else None
+    return {"stages": results, "seconds": seconds, "decision": decision}
+
+
+def record_study(root: str, params: Params, results: dict, seconds: float) -> str:
+    """The study's MLflow run (eval metrics, dvc.lock, eval and report artifacts) and its registered FVS
+    model; returns the registry decision."""
+    from pipeline.registry import register, study_candidate
+    from stages.tracking import Tracker, flatten, git_commit, tracking_uri
+
+    logger = get_run_logger()
+    tracker = Tracker(params.profile, uri=tracking_uri(root))
+    candidate = study_candidate(root)
+    with tracker.start_run("study-flow", tags={"stage": "study-flow", **git_commit(root)},
+                           params={"orchestration": dataclasses.asdict(params.orchestration)}) as run:
+        run.log_metrics({f"stage_s/{s}": r["seconds"] for s, r in results.items()}, 0)
+        run.log_metrics({"study_s": seconds, **{f"candidate/{v}": s for v, s in candidate.scores.items()}}, 0)
+        eval_file = Path(root) / "data/eval/metrics.json"
+        if eval_file.is_file():
+            methods = json.loads(eval_file.read_text())["methods"]
+            run.log_metrics({k: v for k, v in flatten(methods).items() if _is_float(v)}, 0)
+            run.log_artifacts(eval_file, "eval")
+        run.log_artifacts(Path(root) / "dvc.lock")
+        if (Path(root) / "data/report").is_dir():
+            run.log_artifacts(Path(root) / "data/report", "report")
+        decision = register(tracker.client, params.orchestration.registry, candidate,
+                            tags={"study_run_id": run.run_id, "profile": params.profile})
+        run.set_tags({"champion.decision": decision.message(), "registry.version": decision.version,
+                      "registry.promoted": str(decision.promoted).lower()})
+    logger.info(decision.message())
+    return decision.message()
+
+
+def _is_float(value: str) -> bool:
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pipeline.flows", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("study", help="run every stage through DVC as a Prefect flow")
+    p.add_argument("--root", default=".", help="the repository (default: the current directory)")
+    p.add_argument("--profile", choices=PROFILES, help="set params.yaml's profile: first")
+    p.add_argument("--task-runner", choices=("threads", "dask"), help="default: orchestration.task_runner")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE",
+                   help="rerun STAGE even if DVC finds it up to date (repeatable)")
+    args = parser.parse_args(argv)
+    if args.profile:
+        set_profile(args.root, args.profile)
+    cfg = study_params(args.root).orchestration
+    try:
+        runner = task_runner(cfg, args.task_runner)
+        out = study.with_options(task_runner=runner)(root=args.root, force=args.force)
+    except StudyFailed as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"study finished in {out['seconds']:.1f} s; {out['decision']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,180 @@
+"""Scheduled retraining on new drive logs.
+
+  python -m pipeline.retrain serve [--root DIR]   serve the deployment on orchestration.retrain.cron
+  python -m pipeline.retrain run [--root DIR]     one retraining run now
+
+New MCAP logs are dropped as `<drop_dir>/<corpus>/<name>.mcap` for a training corpus (car, targeted,
+general). Each is checked the way ingest reads it (topics, metadata, at least one usable window), for
+the ego vehicle its corpus expects and for a scenario id no corpus has yet — a test scenario must never
+be trained on. A log that passes moves to `<accepted_dir>/<corpus>/`, which ingest reads as extra
+logs of that corpus (the test corpus is never extended); one that fails moves to
+`<quarantine_dir>/<corpus>/` beside a `<name>.reason.json`, and the run goes on. Then the study flow
+reruns through DVC (ingest forced: the accepted logs are not a declared dep of it in dvc.yaml, and
+DVC decides the rest), and its new FVS model becomes the registry's champion only if it beats the
+current one on ADE@6.4s (pipeline/registry.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+from prefect import flow, get_run_logger, task
+
+from pipeline.flows import study, study_params, task_runner
+from truckvla.config import Params
+
+DEPLOYMENT = "scheduled-retraining"
+CORPUS_VEHICLE = {"car": "car", "targeted": "truck", "general": "truck"}  # training corpus -> ego vehicle
+PENDING = "pending.json"  # accepted logs that no successful study run has ingested yet
+
+
+@dataclass
+class Intake:
+    accepted: list[dict] = field(default_factory=list)  # {"file" (under accepted_dir), "corpus", "scenarios"}
+    quarantined: list[dict] = field(default_factory=list)  # {"file", "quarantined_as", "reason", "at"}
+
+
+def read_pending(path: Path) -> list[dict]:
+    return json.loads(path.read_text()) if path.is_file() else []
+
+
+def known_scenarios(root: Path, pending: list[dict]) -> dict[str, str]:
+    """scenario id -> corpus, for every scenario already ingested or accepted."""
+    import pyarrow.parquet as pq
+
+    known: dict[str, str] = {}
+    windows = root / "data/windows/windows.parquet"
+    if windows.is_file():
+        table = pq.read_table(windows, columns=["scenario_id", "corpus"])
+        known.update(zip(table.column("scenario_id").to_pylist(), table.column("corpus").to_pylist(),
+                         strict=True))
+    for log in pending:
+        known.update(dict.fromkeys(log["scenarios"], log["corpus"]))
+    return known
+
+
+def check_log(path: Path, corpus: str | None, params: Params,
+              known: dict[str, str]) -> tuple[str | None, set]:
+    """(why the log cannot join `corpus`, or None; its scenario ids)."""
+    from stages.ingest import ingest_file
+
+    if corpus not in CORPUS_VEHICLE:
+        return (f"not in a training corpus directory ({', '.join(CORPUS_VEHICLE)}): new logs never join "
+                "the test corpus"), set()
+    try:
+        found, _warnings, _size = ingest_file((str(path), corpus, params.ingest))
+    except Exception as e:  # a log the reader does not even recognise must not stop the run
+        return f"ingest could not read it: {type(e).__name__}: {e}", set()
+    if not found.rows:
+        reasons = "; ".join(r.reason for r in found.rejections) or "no prediction windows"
+        return f"ingest rejected it: {reasons}", set()
+    scenarios = {row["scenario_id"] for row in found.rows}
+    vehicles = {row["vehicle"] for row in found.rows}
+    if vehicles != {CORPUS_VEHICLE[corpus]}:
+        expected = CORPUS_VEHICLE[corpus]
+        return f"ego vehicle {sorted(vehicles)} does not match corpus {corpus} ({expected})", scenarios
+    clashes = sorted(s for s in scenarios if s in known)
+    if clashes:
+        return f"scenario {clashes[0]} is already in corpus {known[clashes[0]]}", scenarios
+    return None, scenarios
+
+
+def quarantine(path: Path, corpus: str | None, reason: str, quarantine_dir: Path) -> dict:
+    target_dir = quarantine_dir / (corpus or "unsorted")
+    target_dir.mkdir(parents=True, exist_ok=True)
+    target = target_dir / path.name
+    shutil.move(str(path), target)
+    record = {"file": str(path), "quarantined_as": str(target), "reason": reason,
+              "at": datetime.now(UTC).isoformat(timespec="seconds")}
+    (target_dir / f"{path.name}.reason.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+@task(name="take-in-new-logs")
+def take_in_new_logs(root: str) -> Intake:
+    """Move every log of the drop directory to the accepted or the quarantine directory."""
+    logger = get_run_logger()
+    root_path = Path(root)
+    params = study_params(root)
+    cfg = params.orchestration.retrain
+    drop, accepted_dir = root_path / cfg.drop_dir, root_path / cfg.accepted_dir
+    quarantine_dir = root_path / cfg.quarantine_dir
+    pending_file = accepted_dir / PENDING
+    pending = read_pending(pending_file)
+    known = known_scenarios(root_path, pending)
+    intake = Intake()
+    for path in sorted(drop.rglob("*.mcap")) if drop.is_dir() else []:
+        relative = path.relative_to(drop)
+        corpus = relative.parts[0] if len(relative.parts) == 2 else None
+        reason, scenarios = check_log(path, corpus, params, known)
+        target = accepted_dir / str(corpus) / path.name
+        if reason is None and target.exists():
+            reason = f"a log named {path.name} was already accepted into {corpus}"
+        if reason is not None:
+            intake.quarantined.append(quarantine(path, corpus, reason, quarantine_dir))
+            logger.warning("quarantined %s: %s", relative, reason)
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(path), target)
+        known.update(dict.fromkeys(scenarios, corpus))
+        log = {"file": str(target.relative_to(root_path)), "corpus": corpus, "scenarios": sorted(scenarios)}
+        intake.accepted.append(log)
+        pending.append(log)
+        pending_file.write_text(json.dumps(pending, indent=2) + "\n")  # at once: survives a crash
+        logger.info("accepted %s into corpus %s", relative, corpus)
+    return intake
+
+
+@flow(name="truckvla-retrain")
+def retrain(root: str = ".") -> dict:
+    """Take in new logs, rerun the study through DVC if any were accepted, and let the registry decide."""
+    logger = get_run_logger()
+    root = str(Path(root).resolve())
+    params = study_params(root)
+    intake = take_in_new_logs(root)
+    pending_file = Path(root) / params.orchestration.retrain.accepted_dir / PENDING
+    pending = read_pending(pending_file)  # this run's logs and any a failed earlier run left
+    if not pending:
+        logger.info("no new logs (%d quarantined): nothing to retrain", len(intake.quarantined))
+        return {"accepted": [], "quarantined": intake.quarantined, "decision": None}
+    runner = task_runner(params.orchestration)
+    out = study.with_options(task_runner=runner)(root=root, force=["ingest"])
+    pending_file.unlink()
+    logger.info("retrained on %d new logs: %s", len(pending), out["decision"])
+    return {"accepted": pending, "quarantined": intake.quarantined, "decision": out["decision"]}
+
+
+def deployment(root: str | Path):
+    """The retraining flow as a deployment on the cron schedule of params.yaml."""
+    from prefect.schedules import Cron
+
+    cfg = study_params(root).orchestration.retrain
+    return retrain.to_deployment(
+        name=DEPLOYMENT,
+        schedule=Cron(cfg.cron, timezone=cfg.timezone),
+        parameters={"root": str(Path(root).resolve())},
+        description="Take in new drive logs, rerun the study through DVC, move the champion if better",
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    from prefect import serve
+
+    parser = argparse.ArgumentParser(prog="python -m pipeline.retrain", description=__doc__.split("\n")[0])
+    parser.add_argument("command", choices=("serve", "run"))
+    parser.add_argument("--root", default=".", help="the repository (default: the current directory)")
+    args = parser.parse_args(argv)
+    if args.command == "serve":
+        serve(deployment(args.root))
+    else:
+        print(json.dumps(retrain(root=args.root), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

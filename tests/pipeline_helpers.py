@@ -1,0 +1,79 @@
+"""Helpers of the orchestration tests: shell commands, repository copies, servers on loopback ports."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sh(args, cwd, check=True, **kw) -> subprocess.CompletedProcess:
+    from pipeline.dvc import dvc_env
+
+    return subprocess.run(args, cwd=cwd, env=dvc_env(), capture_output=True, text=True, check=check, **kw)
+
+
+def dvc(*args, cwd) -> subprocess.CompletedProcess:
+    return sh([sys.executable, "-m", "dvc", *args], cwd)
+
+
+def repo_copy(root: Path, profile: str = "smoke") -> Path:
+    """The committed and untracked-but-not-ignored files, as a clean clone has them, on `profile`."""
+    files = sh(["git", "ls-files", "-co", "--exclude-standard", "-z"], REPO).stdout.split("\0")
+    for name in filter(None, files):
+        if (REPO / name).is_file():
+            (root / name).parent.mkdir(parents=True, exist_ok=True)
+            (root / name).write_bytes((REPO / name).read_bytes())
+    from pipeline.flows import set_profile
+
+    set_profile(root, profile)
+    sh(["git", "init", "-q"], root)
+    sh(["git", "add", "-A"], root)
+    sh(["git", "-c", "user.email=ci@truckvla", "-c", "user.name=ci", "commit", "-qm", "clone"], root)
+    return root
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_http(url: str, timeout_s: float, process: subprocess.Popen | None = None) -> None:
+    import urllib.request
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise RuntimeError(f"{process.args} exited with {process.returncode} before {url} answered")
+        try:
+            with urllib.request.urlopen(url, timeout=2):
+                return
+        except OSError:
+            time.sleep(0.5)
+    raise TimeoutError(f"{url} did not answer within {timeout_s} s")
+
+
+def spawn(args: list[str], log: Path, **kw) -> subprocess.Popen:
+    """A server in its own process group, its output in `log`."""
+    with log.open("w") as out:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, **kw)
+
+
+def stop(process: subprocess.Popen) -> None:
+    """Stop a server we started, by its pid (and its process group: servers fork workers)."""
+    import signal
+
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=10)

@@ -1,0 +1,224 @@
+"""The study flow: the stage graph from DVC, the fan-out, retries and failures on small real DVC repos,
+and the whole smoke study through the flow on a 2-worker Dask LocalCluster against `dvc repro`."""
+
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from pipeline_helpers import dvc, sh
+
+from pipeline.dvc import stage_graph
+from pipeline.flows import StudyFailed, study, task_runner
+from truckvla.config import load_params
+
+pytest_plugins = ["pipeline_fixtures"]
+
+REPO = Path(__file__).resolve().parents[1]
+PY = "python"  # the stages' interpreter: pipeline.dvc puts this venv first on PATH
+
+
+def tiny_repo(root: Path, stages: dict, orchestration: dict | None = None) -> Path:
+    """A git + DVC repository with the shipped params.yaml (its orchestration section patched) and the
+    given dvc.yaml stages."""
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    raw["orchestration"].update(orchestration or {})
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    (root / "dvc.yaml").write_text(yaml.safe_dump({"stages": stages}, sort_keys=False))
+    sh(["git", "init", "-q"], root)
+    dvc("init", "-q", cwd=root)
+    return root
+
+
+def sleeper(name: str, seconds: float) -> str:
+    """A stage command that records when it started and ended."""
+    return (f"{PY} -c \"import json, time; t = time.time(); time.sleep({seconds}); "
+            f"json.dump([t, time.time()], open('out/{name}.json', 'w'))\"")
+
+
+MATRIX_STAGES = {
+    "prepare": {"cmd": f"{PY} -c \"import os; os.makedirs('out', exist_ok=True); open('out/prep', 'w')\"",
+                "outs": ["out/prep"]},
+    "member": {"matrix": {"source": ["a", "b"], "draw": [0, 1]},
+               "cmd": sleeper("${item.source}-${item.draw}", 3.0),
+               "deps": ["out/prep"], "outs": ["out/${item.source}-${item.draw}.json"]},
+    "collect": {"cmd": f"{PY} -c \"import glob; "
+                       f"open('out/all', 'w').write(str(len(glob.glob('out/*-*.json'))))\"",
+                "deps": [f"out/{m}.json" for m in ("a-0", "a-1", "b-0", "b-1")], "outs": ["out/all"]},
+}
+
+
+def test_the_stage_graph_comes_from_dvc_with_matrix_members_expanded(tmp_path):
+    graph = stage_graph(tiny_repo(tmp_path, MATRIX_STAGES))
+    members = ("member@a-0", "member@a-1", "member@b-0", "member@b-1")
+    assert graph.order == ("prepare", *members, "collect")
+    assert graph.upstream["member@b-1"] == ("prepare",) and graph.upstream["collect"] == members
+    assert graph.independent_groups() == {"member": members}
+    assert graph.steps() == [("prepare",), members, ("collect",)]  # only the members run at once
+
+
+def test_the_shipped_dvc_yaml_gives_every_stage_after_its_inputs():
+    graph = stage_graph(REPO)
+    dvc_yaml = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    names = {s.split("@")[0] for s in graph.order}
+    assert names == set(dvc_yaml)
+    for stage, deps in graph.upstream.items():
+        assert all(graph.order.index(d) < graph.order.index(stage) for d in deps)
+    if "sweep" in dvc_yaml:  # the data-efficiency sweep: one member per (source, budget, draw)
+        params = yaml.safe_load((REPO / "params.yaml").read_text())
+        split = params["split"]
+        expected = len(split["sources"]) * len(split["budgets"]) * split["draws"]
+        assert len(graph.independent_groups()["sweep"]) == expected
+        assert graph.independent_groups()["sweep"] in graph.steps()  # the members fan out together
+    assert all(len(step) == 1 for step in graph.steps() if "@" not in step[0])  # the rest one by one
+
+
+@pytest.mark.parametrize("runner", ["threads", "dask"])
+def test_independent_stages_run_at_once_and_the_rest_in_dag_order(tmp_path, prefect_harness, runner):
+    root = tiny_repo(tmp_path, MATRIX_STAGES, {"max_workers": 4, "dask": {"address": "", "n_workers": 2}})
+    cfg = load_params(root / "params.yaml").orchestration
+    out = study.with_options(task_runner=task_runner(cfg, runner))(root=str(root), record=False)
+    assert all(r["ran"] for r in out["stages"].values())
+    spans = {p.stem: json.loads(p.read_text()) for p in (root / "out").glob("*-*.json")}
+    assert len(spans) == 4
+    members = [r for stage, r in out["stages"].items() if stage.startswith("member@")]
+    workers = {r["worker"] for r in members}
+    if runner == "dask":  # the members ran in both worker processes of the LocalCluster, not in the flow's
+        assert len(workers) == 2 and f"{socket.gethostname()}:{os.getpid()}" not in workers
+    else:  # all four threads at once: every member started before the first one ended
+        assert max(start for start, _ in spans.values()) < min(end for _, end in spans.values())
+    # Collect ran after every member.
+    assert (root / "out/all").read_text() == "4"
+    assert (root / "out/all").stat().st_mtime >= max(end for _, end in spans.values())
+    # DVC recorded every stage: a second flow run finds them all up to date.
+    again = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(root), record=False)
+    assert not any(r["ran"] for r in again["stages"].values())
+    assert "up to date" in dvc("status", cwd=root).stdout or dvc("status", cwd=root).stdout.strip() == ""
+
+
+FAILING_STAGES = {
+    "ok": {"cmd": f"{PY} -c \"open('ok.txt', 'w')\"", "outs": ["ok.txt"]},
+    "broken": {"cmd": f"{PY} -c \"import sys; print('loading the corpus'); "
+                      f"sys.exit('error: the corpus is gone (exit 3)')\"",
+               "deps": ["ok.txt"], "outs": ["broken.txt"]},
+    "after": {"cmd": f"{PY} -c \"open('after.txt', 'w')\"", "deps": ["broken.txt"], "outs": ["after.txt"]},
+    "flaky": {"cmd": f"{PY} -c \"import os, sys; "
+                     f"n = int(open('tries').read()) if os.path.exists('tries') else 0; "
+                     f"open('tries', 'w').write(str(n + 1)); sys.exit(1 if n < 1 else 0)\" && "
+                     f"{PY} -c \"open('flaky.txt', 'w')\"",
+              "outs": ["flaky.txt"]},
+}
+
+
+def task_runs(flow_run_name: str) -> dict:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterName
+
+    with get_client(sync_client=True) as client:
+        by_name = FlowRunFilter(name=FlowRunFilterName(any_=[flow_run_name]))
+        (flow_run,) = client.read_flow_runs(flow_run_filter=by_name)
+        runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id={"any_": [flow_run.id]}))
+    return {r.name: r for r in runs}
+
+
+def test_a_failing_stage_is_retried_then_fails_the_study_naming_the_stage_and_its_log(tmp_path,
+                                                                                    prefect_harness):
+    root = tiny_repo(tmp_path, FAILING_STAGES, {"retries": 2, "retry_delay_s": 0.1})
+    cfg = load_params(root / "params.yaml").orchestration
+    flow_run_name = f"failing-{time.time_ns()}"
+    flow = study.with_options(task_runner=task_runner(cfg, "threads"), flow_run_name=flow_run_name)
+    start = time.perf_counter()
+    with pytest.raises(StudyFailed) as info:
+        flow(root=str(root), record=False)
+    message = str(info.value)
+    assert "stage 'broken' failed (dvc exit status" in message
+    assert "error: the corpus is gone (exit 3)" in message and "loading the corpus" in message
+    assert str(root / "data/logs/broken.log") in message
+    assert "not run because an upstream stage failed: after" in message
+    # Retries: 1 + 2 attempts of the broken stage, each in its log, with the backoff 0.1 s then 0.2 s.
+    runs = task_runs(flow_run_name)
+    assert runs["broken"].run_count == 3 and runs["broken"].state.is_failed()
+    assert (root / "data/logs/broken.log").read_text().count("== attempt ") == 3
+    assert "== attempt 3 " in (root / "data/logs/broken.log").read_text()
+    assert time.perf_counter() - start >= 0.3
+    # The flaky stage failed once and passed on its retry: a failure stops only its downstream stages.
+    assert runs["flaky"].run_count == 2 and runs["flaky"].state.is_completed()
+    assert (root / "flaky.txt").exists() and (root / "ok.txt").exists() and not (root / "after.txt").exists()
+    assert "after" not in runs  # never submitted
+
+
+# --- the smoke study -------------------------------------------------------------------------------
+
+def lock(root: Path) -> dict:
+    return yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+
+
+def without_hashes(entries: list[dict]) -> list[str]:
+    return sorted(e["path"] for e in entries)
+
+
+@pytest.mark.slow
+def test_the_flow_runs_every_stage_and_fans_out_on_dask(smoke_study):
+    root = smoke_study.by_flow
+    graph = stage_graph(root)
+    assert set(smoke_study.flow_result["stages"]) == set(graph.order)
+    assert set(lock(root)) == set(graph.order)
+    for stage in graph.order:
+        for out in lock(root)[stage].get("outs", []):
+            assert (root / out["path"]).exists(), f"{stage}: {out['path']} missing"
+    for member in graph.independent_groups().get("sweep", ()):
+        assert (root / "data/sweep" / member.split("@")[1] / "metrics.json").is_file()
+    print(f"smoke: dvc repro {smoke_study.dvc_s:.1f} s; "
+          f"study flow on 2 Dask workers {smoke_study.flow_s:.1f} s")
+
+
+@pytest.mark.slow
+def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study):
+    by_flow, by_dvc = smoke_study.by_flow, smoke_study.by_dvc
+    flow_lock, dvc_lock = lock(by_flow), lock(by_dvc)
+    assert list(flow_lock) != [] and set(flow_lock) == set(dvc_lock)
+    for stage in dvc_lock:
+        a, b = flow_lock[stage], dvc_lock[stage]
+        assert a["cmd"] == b["cmd"] and a.get("params") == b.get("params"), stage
+        assert without_hashes(a.get("deps", [])) == without_hashes(b.get("deps", [])), stage
+        assert without_hashes(a.get("outs", [])) == without_hashes(b.get("outs", [])), stage
+        code = [d for d in b.get("deps", []) if not d["path"].startswith("data/")]
+        assert [d for d in a.get("deps", []) if not d["path"].startswith("data/")] == code, stage
+    # Deterministic outputs are the same bytes.
+    for path in ("data/windows/windows.parquet", "data/splits/manifest.json"):
+        assert (by_flow / path).read_bytes() == (by_dvc / path).read_bytes(), path
+    # DVC takes the flow's dvc.lock as its own: nothing is stale, `dvc repro` reruns nothing ...
+    before = (by_flow / "dvc.lock").read_bytes()
+    assert "Running stage" not in dvc("repro", cwd=by_flow).stdout
+    assert (by_flow / "dvc.lock").read_bytes() == before
+    # ... and the flow over the tree `dvc repro` made runs nothing and changes no byte of its lock.
+    before = (by_dvc / "dvc.lock").read_bytes()
+    cfg = load_params(by_dvc / "params.yaml").orchestration
+    out = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(by_dvc), record=False)
+    assert not any(r["ran"] for r in out["stages"].values())
+    assert (by_dvc / "dvc.lock").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_the_study_registers_its_fvs_model_as_the_first_champion(smoke_study):
+    from mlflow.tracking import MlflowClient
+
+    from stages.tracking import tracking_uri
+
+    root = smoke_study.by_flow
+    cfg = load_params(root / "params.yaml").orchestration.registry
+    client = MlflowClient(tracking_uri=tracking_uri(root))
+    champion = client.get_model_version_by_alias(cfg.model_name, cfg.alias)
+    assert champion.tags["variant"] in ("fvs-mlp", "fvs-transformer")
+    assert smoke_study.flow_result["decision"] == champion.tags["champion.decision"]
+    assert "first version" in smoke_study.flow_result["decision"]
+    model_metrics = json.loads((root / "data/models" / champion.tags["variant"] / "metrics.json").read_text())
+    assert champion.run_id == model_metrics["mlflow_run_id"]
+    if (root / "data/eval/metrics.json").is_file():
+        methods = json.loads((root / "data/eval/metrics.json").read_text())["methods"]
+        scores = {v: methods[v]["k1"]["ade@6.4s"]["mean"] for v in ("fvs-mlp", "fvs-transformer")}
+        assert champion.tags["metric"] == "test/ade@6.4s"
+        assert float(champion.tags["ade_6.4s"]) == pytest.approx(min(scores.values()), abs=1e-6)
