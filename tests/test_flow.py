@@ -150,15 +150,21 @@ def test_detached_expert_variant_sends_gradients_through_the_hook_only():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in e.parameters())
 
 
+def expert_batches(e, sample):
+    """sample()'s result without autograd, and the batch size of every expert forward it made."""
+    calls = []
+    handle = e.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
+    with torch.no_grad():
+        out = sample()
+    handle.remove()
+    return out, calls
+
+
 def test_best_of_runs_all_candidates_in_one_batch_equal_to_sampling_each_on_its_own():
     e = tiny()
     _, z = data(3)
     noise = torch.randn(3, 16, 64, 2)
-    calls = []
-    handle = e.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
-    with torch.no_grad():
-        cands = best_of(e, z, noise)
-    handle.remove()
+    cands, calls = expert_batches(e, lambda: best_of(e, z, noise))
     assert cands.shape == (3, 16, 64, 2)
     assert calls == [48] * 10  # K expert calls, each over all 3 x 16 candidates
     with torch.no_grad():
@@ -174,11 +180,7 @@ def test_best_of_takes_windows_in_chunks_without_changing_the_candidates():
     e = tiny()
     _, z = data(5)
     noise = torch.randn(5, 16, 64, 2)
-    calls = []
-    handle = e.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
-    with torch.no_grad():
-        chunked = best_of(e, z, noise, max_rows=32)  # 2 windows x 16 candidates per batch
-    handle.remove()
+    chunked, calls = expert_batches(e, lambda: best_of(e, z, noise, max_rows=32))  # 2 windows x 16 per batch
     assert calls == [32] * 10 + [32] * 10 + [16] * 10
     with torch.no_grad():
         torch.testing.assert_close(chunked, best_of(e, z, noise), atol=1e-5, rtol=1e-5)
