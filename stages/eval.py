@@ -47,6 +47,7 @@ from truckvla.evaluation import (
 from truckvla.expert import CheckpointError
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
 from truckvla.steering import load_steering
+from truckvla.training import torch_threads
 
 OUT = Path("data/eval")
 SFT_HINT = "the sft stage (dvc repro sft)"
@@ -87,12 +88,8 @@ def load_methods(p: Params, context_dim: int) -> list[ExpertMethods]:
 
 def main() -> None:
     p = params()
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(1)  # every rollout runs on one thread: the numbers do not depend on the workers
-    try:
+    with torch_threads(1):  # every rollout runs on one thread: the numbers do not depend on the workers
         _main(p)
-    finally:
-        torch.set_num_threads(threads_before)
 
 
 def test_windows(p: Params, inputs) -> tuple:

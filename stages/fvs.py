@@ -18,7 +18,6 @@ training stage reads (stages.runs.load_inputs).
 
 from __future__ import annotations
 
-import os
 import shutil
 import time
 from dataclasses import asdict
@@ -32,7 +31,7 @@ from truckvla.config import FVSConfig, Params
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
 from truckvla.steer_training import eta_reference, freeze, preload, train_steering, validate_steering
 from truckvla.steering import ARCHS, SteeringSpec, build_steering, n_trainable, steering_specs
-from truckvla.training import VAL_METRIC, NonFiniteLossError
+from truckvla.training import VAL_METRIC, NonFiniteLossError, torch_threads
 
 SFT = MODELS / "sft-targeted"
 SFT_HINT = "the sft stage (dvc repro sft)"
@@ -69,12 +68,8 @@ def main() -> None:
     cfg: FVSConfig = p.fvs
     require_sft()  # before reading anything else
     start = time.perf_counter()
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(cfg.train.threads or os.cpu_count() or 1)
-    try:
+    with torch_threads(cfg.train.threads):
         summaries = _main(p, cfg)
-    finally:
-        torch.set_num_threads(threads_before)
     wall = time.perf_counter() - start
     sft_ade = next(iter(summaries.values()))["sft_val"][VAL_METRIC]
     print(f"fvs stage: {wall:.1f} s; val {VAL_METRIC}: sft-targeted {sft_ade:.3f} m, " + ", ".join(

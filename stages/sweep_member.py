@@ -6,8 +6,6 @@ import json
 import time
 from pathlib import Path
 
-import torch
-
 from stages.common import StageError, write_json
 from stages.eval import EXPERTS
 from stages.runs import METRICS_FILE, MODELS, init_from, load_inputs, split_windows, train_model
@@ -15,6 +13,7 @@ from stages.sweep import parent_run_id, sweep_key
 from stages.tracking import TrackedRun, Tracker
 from truckvla.config import Params
 from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores
+from truckvla.training import torch_threads
 
 
 def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) -> dict:
@@ -56,12 +55,8 @@ def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) 
         parent_run_id=parent,
         out_dir=out_dir,
     )
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(p.sft.train.threads or threads_before)
-    try:
+    with torch_threads(p.sft.train.threads):  # as the member trained: two members share the cores
         test_scores = k1_scores(ExpertMethods(expert, plain=name), test, inputs.cache, p.eval.seeds)[name]
-    finally:
-        torch.set_num_threads(threads_before)
     summary.update(
         source=source,
         budget=budget,

@@ -33,6 +33,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -377,6 +378,17 @@ class _EMA:
 # ------------------------------------------------------------------------------------------ the loop
 
 
+@contextmanager
+def torch_threads(n: int):
+    """Run the block on `n` torch CPU threads (0 = one per core), restoring the count afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n or os.cpu_count() or 1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def train_expert(
     expert: ActionExpert,
     train: WindowSet,
@@ -407,27 +419,9 @@ def train_expert(
         raise ValueError("the training set is empty")
     out_dir = Path(out_dir)
     work_dir = Path(work_dir) if work_dir is not None else out_dir / "checkpoint"
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
-    try:
-        return _train(
-            expert,
-            train,
-            val,
-            contexts,
-            cfg,
-            out_dir,
-            work_dir,
-            init,
-            fingerprint_extra,
-            meta or {},
-            log,
-            progress,
-            desc,
-            stop_after,
-        )
-    finally:
-        torch.set_num_threads(threads_before)
+    with torch_threads(cfg.threads):
+        return _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerprint_extra,
+                      meta or {}, log, progress, desc, stop_after)
 
 
 def _train(
