@@ -39,13 +39,7 @@ CFG = EmbedConfig(backbone="efficientnet_lite0", grid=2, dim=128, seed=0, input_
                   batch_windows=2, shard_windows=4, workers=1)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The stage encodes on one thread per process; so do these tests (and they stay quick on a busy box)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # the stage encodes on one thread per process
 
 
 @pytest.fixture(scope="module")
