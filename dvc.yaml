@@ -6,7 +6,6 @@ stages:
     deps:
       - stages/synth.py
       - truckvla/world
-      - truckvla/logs/mcap_writer.py
       - truckvla/logs/topics.py
     params:
       - profile

@@ -36,8 +36,8 @@ from truckvla.backbones import build_backbone
 from truckvla.backbones.efficientnet_lite import MEAN, STD, load_lite0
 from truckvla.cache import ContextCache, active_cache_dir
 from truckvla.config import load_params
-from truckvla.logs.mcap_writer import write_drive_mcap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
+from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 

@@ -19,8 +19,8 @@ import numpy as np
 
 from stages.ingest import ingest_file
 from truckvla.config import load_params
-from truckvla.logs.mcap_writer import write_drive_mcap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
+from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 

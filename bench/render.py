@@ -24,8 +24,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from truckvla.logs.mcap_reader import read_log  # noqa: E402
-from truckvla.logs.mcap_writer import write_drive_mcap  # noqa: E402
 from truckvla.world.cameras import CameraRig, DriveRenderer  # noqa: E402
+from truckvla.world.mcap_writer import write_drive_mcap  # noqa: E402
 from truckvla.world.types import Actor, Drive, Road, ScenarioSpec, StaticObject  # noqa: E402
 
 FLOOR = 800.0  # images/s per core, render + JPEG

@@ -19,8 +19,8 @@ from tqdm import tqdm
 
 from stages.common import params, run, workers, write_json
 from truckvla.config import SynthConfig
-from truckvla.logs.mcap_writer import write_drive_mcap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
+from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 from truckvla.world.types import Drive, ScenarioSpec

@@ -29,7 +29,7 @@ from truckvla.backbones import (
 )
 from truckvla.cache import ContextCache, OnlineContext, active_cache_dir, read_index
 from truckvla.config import EmbedConfig, load_params
-from truckvla.logs.mcap_writer import write_drive_mcap
+from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate

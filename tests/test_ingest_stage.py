@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from truckvla.logs.mcap_writer import write_drive_mcap
 from truckvla.logs.topics import TopicMap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
+from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 

@@ -21,9 +21,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer
 
 from truckvla.logs.mcap_reader import LogError, RawLog, decode_jpeg, read_log
-from truckvla.logs.mcap_writer import DEFAULT_START_NS, scenario_metadata, write_drive_mcap
 from truckvla.logs.topics import DEFAULT_TOPICS, TopicMap, default_camera_topic
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
+from truckvla.world.mcap_writer import DEFAULT_START_NS, scenario_metadata, write_drive_mcap
 from truckvla.world.preview import preview_image, preview_png
 from truckvla.world.types import CAMERAS, Actor, Drive, Road, ScenarioSpec, StaticObject
 

@@ -32,13 +32,13 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from truckvla.logs.topics import (
     CAMERA_SCHEMA,
+    CAMERAS,
     DEFAULT_TOPICS,
     POSE_SCHEMAS,
     REQUIRED_METADATA_KEYS,
     SCENE_SCHEMA,
     TopicMap,
 )
-from truckvla.world.types import CAMERAS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECOVER_HINT = "repair it with `mcap recover` (mcap CLI) or copy it again from the recorder"

@@ -9,7 +9,10 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 
-from truckvla.world.types import CAMERAS
+CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")  # the rig every log must carry
+# The values of the scenario record's family and vehicle that the study knows (others are warned about).
+FAMILIES = ("construction", "accident", "general")
+VEHICLES = ("truck", "car")
 
 CAMERA_SCHEMA = "foxglove.CompressedImage"
 # Pose schemas the reader understands (the writer uses PoseInFrame).

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from truckvla.config import WindowConfig
-from truckvla.world.types import CAMERAS
+from truckvla.logs.topics import CAMERAS
 
 POSE_DT = 0.1  # the action space's pose step, seconds
 JITTER_TOLERANCE_S = 1e-3  # a frame stamped this much after its instant still counts as "at" it

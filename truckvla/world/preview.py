@@ -74,8 +74,8 @@ def _view_from_log(log: RawLog, t: float | None) -> _View:
 
 
 def _view_from_drive(drive: Drive, t: float | None, rig) -> _View:
-    from truckvla.logs.mcap_writer import road_entity, scene_update
     from truckvla.world.cameras import CameraRig, render_frame
+    from truckvla.world.mcap_writer import road_entity, scene_update
 
     tt = np.asarray(drive.t, dtype=float)
     t = _default_t(tt, None) if t is None else float(t)

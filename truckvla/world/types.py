@@ -12,9 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FAMILIES = ("construction", "accident", "general")
-VEHICLES = ("truck", "car")
-CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")
+# The camera, family and vehicle names are the logs' vocabulary; the world re-exports them.
+from truckvla.logs.topics import CAMERAS, FAMILIES, VEHICLES  # noqa: F401
 
 
 @dataclass(frozen=True)
