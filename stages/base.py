@@ -29,6 +29,8 @@ def main() -> None:
     val = split_windows(inputs, cfg.corpus, "val")
     extra = {"truck_val": split_windows(inputs, TRUCK_VAL, "val")} if cfg.corpus != TRUCK_VAL else {}
     expert = new_expert(p.expert, inputs.cache.dim, cfg.train.seed)
+    if p.expert.flow_scale == "fitted":  # the flow space of Base and of every model fine-tuned from it
+        expert.fit_flow_scale(train.actions, inputs.cache.get(list(train.window_ids)))
     train_model(
         NAME,
         stage="base",

@@ -35,9 +35,13 @@ class PointMassOracle(nn.Module):
         super().__init__()
         self.target = target
         self.cfg = ExpertConfig(8, 1, 1, 1, 1, steps)
+        self.flow_scale = torch.ones(target.shape[-2:])
 
     def encode_context(self, context):
-        return ContextMemory(((context, context),))
+        return ContextMemory(((context, context),), torch.zeros(context.shape[0], *self.target.shape[-2:]))
+
+    def source(self, noise, memory):
+        return noise
 
     def forward(self, x, tau, memory, return_hidden=False):
         v = (self.target - x) / (1.0 - tau)

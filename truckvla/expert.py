@@ -27,6 +27,25 @@ Architecture (like Alpamayo's action expert, scaled to a CPU)
   projected context, a SiLU MLP of width ``ffn_mult * d``; each block's cross-attention keys/values
   are computed once per context (:class:`ContextMemory`), not once per Euler step;
 * final LayerNorm (its output is ``h``) and an out-projection to 2 per waypoint.
+
+FLOW SPACE (ExpertConfig ``prior``, ``flow_scale``, ``ego_input``)
+-----------------------------------------------------------------
+Driving actions are tiny next to unit noise: the normalized curvature of a highway drive varies by
+~0.03 around the vehicle's current one, and a 0.003 error is a metre at 6.4 s. So the flow does not
+start from ``N(0, I)`` but from ``x_0 = prior + s * eps``:
+
+* ``prior`` [B, 64, 2]: with ``prior = "ctrv"`` the constant-turn-rate plan of the window's own
+  history (acceleration 0, curvature = yaw rate / speed, :func:`ctrv_prior`), read from the history
+  span of the context (the last 16 tokens; truckvla.backbones.base.history_from_tokens), so every
+  caller keeps passing just the context; "none" is the plain ``N(0, I)`` flow;
+* ``s`` [64, 2] (the ``flow_scale`` buffer): with "fitted", the per-waypoint std of ``x* - prior``
+  over the Base training corpus (:meth:`ActionExpert.fit_flow_scale`), saved with the weights and
+  inherited by every model fine-tuned from it; "unit" keeps 1.
+
+The network sees ``y = (x - prior) / s`` and returns ``v = s * v_y``, so in action space the
+interpolant, the velocity target ``x* - x_0`` and every sampler and steering rule are unchanged; the
+training loss is the MSE in the standardized space (truckvla.flow.cfm_loss). ``ego_input`` adds an
+MLP of the 16 decoded history poses and the prior curvature to every action token.
 """
 
 from __future__ import annotations
@@ -44,10 +63,14 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from truckvla.actions import N_FUTURE
+from truckvla.actions import N_FUTURE, N_HISTORY, NATIVE_NORM
+from truckvla.backbones.base import history_from_tokens
 from truckvla.config import ExpertConfig
 
 ACTION_DIM = 2
+PRIOR_FIT_POSES = 10  # the last 1.0 s of history: the prior's yaw rate is their least-squares slope
+PRIOR_MIN_SPEED = 1.0  # m/s: below it the curvature prior divides by this (no blow-up at standstill)
+FLOW_SCALE_FLOOR = 1e-3  # smallest fitted noise scale (normalized action units)
 
 __all__ = [
     "ACTION_DIM",
@@ -55,6 +78,7 @@ __all__ = [
     "CheckpointError",
     "ContextMemory",
     "ExpertOutput",
+    "ctrv_prior",
     "fourier_features",
     "load_expert",
     "read_checkpoint",
@@ -65,13 +89,24 @@ __all__ = [
 
 
 class ContextMemory(NamedTuple):
-    """The context projected once: per block the cross-attention keys and values [B, heads, M, hd]."""
+    """The context projected once: per block the cross-attention keys and values [B, heads, M, hd],
+    the flow's prior (the noise centre in action space, [B, 64, 2]) and the ego features [B, d]."""
 
     kv: tuple[tuple[Tensor, Tensor], ...]
+    prior: Tensor
+    ego: Tensor | None = None
 
     @property
     def batch(self) -> int:
         return self.kv[0][0].shape[0]
+
+    def rows(self, start: int, stop: int) -> ContextMemory:
+        """The memory of windows start .. stop - 1."""
+        return ContextMemory(
+            tuple((k[start:stop], v[start:stop]) for k, v in self.kv),
+            self.prior[start:stop],
+            None if self.ego is None else self.ego[start:stop],
+        )
 
 
 class ExpertOutput(NamedTuple):
@@ -148,6 +183,13 @@ class ActionExpert(nn.Module):
         self.blocks = nn.ModuleList(_Block(d, cfg.n_heads, cfg.ffn_mult) for _ in range(cfg.n_layers))
         self.norm_out = nn.LayerNorm(d)
         self.out_proj = nn.Linear(d, ACTION_DIM)
+        # Ego features: the 16 decoded history poses (x, y, yaw, speed, scaled) and the prior curvature.
+        self.ego_proj = (
+            nn.Sequential(nn.Linear(N_HISTORY * 4 + 1, d), nn.SiLU(), nn.Linear(d, d)) if cfg.ego_input else None
+        )
+        # Per-waypoint noise scale of the flow space (FLOW SPACE below); fitted ones are saved with the model.
+        fitted = cfg.flow_scale == "fitted"
+        self.register_buffer("flow_scale", torch.ones(horizon, ACTION_DIM), persistent=fitted)
 
     # -- description ---------------------------------------------------------------------------
 
@@ -179,7 +221,36 @@ class ActionExpert(nn.Module):
         if context.dim() != 3 or context.shape[-1] != self.context_dim:
             raise ValueError(f"context must be [B, M, {self.context_dim}], got {tuple(context.shape)}")
         m = self.ctx_proj(context)
-        return ContextMemory(tuple(block.memory(m) for block in self.blocks))
+        kv = tuple(block.memory(m) for block in self.blocks)
+        if self.cfg.prior == "none" and self.ego_proj is None:
+            return ContextMemory(kv, context.new_zeros(context.shape[0], self.horizon, ACTION_DIM))
+        if context.shape[1] < N_HISTORY:
+            raise ValueError(f"prior/ego_input read the last {N_HISTORY} context tokens (the history span); "
+                             f"the context has {context.shape[1]}")
+        poses = history_from_tokens(context[:, -N_HISTORY:])
+        prior = ctrv_prior(poses, self.horizon)
+        if self.cfg.prior == "none":
+            prior = torch.zeros_like(prior)
+        ego = None
+        if self.ego_proj is not None:
+            ego = self.ego_proj(torch.cat((poses.flatten(1), ctrv_prior(poses, 1)[:, 0, 1:]), -1))
+        return ContextMemory(kv, prior, ego)
+
+    def source(self, noise: Tensor, memory: ContextMemory) -> Tensor:
+        """The flow's x_0 from standard noise [N, 64, 2]: prior + flow_scale * noise (FLOW SPACE)."""
+        return _per_candidate(memory.prior, noise.shape[0]) + self.flow_scale * noise
+
+    @torch.no_grad()
+    def fit_flow_scale(self, actions: Tensor, context: Tensor) -> Tensor:
+        """Set the noise scale to the per-waypoint std of (x* - prior) over training windows (actions
+        [N, 64, 2], their contexts [N, M, C]); returns it. Only for flow_scale = "fitted"."""
+        if self.cfg.flow_scale != "fitted":
+            raise ValueError("fit_flow_scale: the expert's flow_scale is 'unit'")
+        if actions.shape[0] < 2:
+            raise ValueError(f"fit_flow_scale: needs at least 2 training windows, got {actions.shape[0]}")
+        residual = actions - self.encode_context(context).prior
+        self.flow_scale.copy_(residual.std(0).clamp(min=FLOW_SCALE_FLOOR))
+        return self.flow_scale.clone()
 
     def forward(
         self, x: Tensor, tau: Tensor | float, context: Tensor | ContextMemory, return_hidden: bool = False
@@ -191,19 +262,40 @@ class ActionExpert(nn.Module):
         if n % memory.batch:
             raise ValueError(f"x batch {n} must be a multiple of the context batch {memory.batch}")
         tau = torch.as_tensor(tau, dtype=x.dtype, device=x.device).expand(n)
+        y = (x - _per_candidate(memory.prior, n)) / self.flow_scale
         feats = torch.cat(
             (
-                fourier_features(x[..., 0], self.action_freqs),
-                fourier_features(x[..., 1], self.action_freqs),
+                fourier_features(y[..., 0], self.action_freqs),
+                fourier_features(y[..., 1], self.action_freqs),
                 fourier_features(tau, self.time_freqs).unsqueeze(1).expand(n, self.horizon, -1),
             ),
             -1,
         )
         hid = self.in_proj(feats) + self.pos
+        if memory.ego is not None:
+            hid = hid + _per_candidate(memory.ego, n).unsqueeze(1)
         for block, kv in zip(self.blocks, memory.kv, strict=True):
             hid = block(hid, kv)
         hid = self.norm_out(hid)
-        return ExpertOutput(self.out_proj(hid), hid if return_hidden else None)
+        return ExpertOutput(self.out_proj(hid) * self.flow_scale, hid if return_hidden else None)
+
+
+def _per_candidate(t: Tensor, n: int) -> Tensor:
+    """Rows of a per-window tensor [B, ...] repeated for the n // B consecutive candidates of each window."""
+    g = n // t.shape[0]
+    return t if g == 1 else t.repeat_interleave(g, 0)
+
+
+def ctrv_prior(poses: Tensor, horizon: int = N_FUTURE) -> Tensor:
+    """The constant-turn-rate, constant-velocity plan in the action space, [B, horizon, 2] normalized:
+    acceleration 0 and the curvature yaw_rate / max(v0, PRIOR_MIN_SPEED), the yaw rate being the
+    least-squares slope of the last PRIOR_FIT_POSES history yaws. poses [B, 16, 4] (x, y, yaw, speed)."""
+    t = torch.arange(PRIOR_FIT_POSES, dtype=poses.dtype, device=poses.device) * 0.1
+    t = t - t.mean()
+    yaw_rate = (poses[:, -PRIOR_FIT_POSES:, 2] * t).sum(1) / t.square().sum()
+    curvature = yaw_rate / poses[:, -1, 3].abs().clamp(min=PRIOR_MIN_SPEED)
+    accel = torch.zeros_like(curvature)
+    return NATIVE_NORM.normalize(accel, curvature)[:, None].expand(-1, horizon, -1).contiguous()
 
 
 # ---------------------------------------------------------------------------------------------

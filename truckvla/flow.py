@@ -2,12 +2,14 @@
 
 Conventions (DESIGN.md section 6, the paper's Eq. for L_SFT)
 -------------------------------------------------------------
-* interpolant ``x_tau = tau x* + (1 - tau) eps`` with ``eps ~ N(0, I)``; target velocity ``x* - eps``;
-  the loss is the mean squared error over the ``[N, 64, 2]`` actions;
+* interpolant ``x_tau = tau x* + (1 - tau) x_0`` with ``x_0 = expert.source(eps) = prior + s eps``,
+  ``eps ~ N(0, I)`` (truckvla.expert "FLOW SPACE"; prior 0 and s 1 give the plain flow); target
+  velocity ``x* - x_0``; the loss is the mean squared error over the ``[N, 64, 2]`` actions, divided
+  by ``s`` (the standardized space);
 * training flow time ``tau = 0.999 (1 - u)`` with ``u ~ Beta(1.5, 1)`` (``"beta"``, the default: more
   weight on the noisy end) or ``u ~ U(0, 1)`` (``"uniform"``). Beta(1.5, 1) has CDF ``u^1.5``, so it
   is drawn exactly by inversion from a seeded uniform (``torch.Generator`` friendly);
-* sampling: ``x_0`` is the given noise, ``K`` Euler steps on the even grid ``tau_k = k / K``:
+* sampling: ``x_0 = expert.source(noise)`` from the given noise, ``K`` Euler steps on the even grid ``tau_k = k / K``:
   ``x_{k+1} = x_k + dtau_k (v_k + dv_k)``, ``v_k = v_phi(x_k, tau_k, z)``, where ``dv_k`` is the
   optional ``correction(x_k, v_k, h_k, tau_k, k)`` hook (0 without one). FVS passes a hook that
   returns ``alpha * A(x_k, v_k, h_k, tau_k, k)``.
@@ -80,9 +82,10 @@ def cfm_loss(
         eps = torch.randn(x_star.shape, generator=generator, dtype=x_star.dtype, device=x_star.device)
     if tau is None:
         tau = sample_tau(n, generator, schedule, device=x_star.device).to(x_star.dtype)
-    x_tau, target = interpolate(x_star, eps, tau)
-    velocity = expert(x_tau, tau, context).velocity
-    return (velocity - target).square().mean()
+    memory = context if isinstance(context, ContextMemory) else expert.encode_context(context)
+    x_tau, target = interpolate(x_star, expert.source(eps, memory), tau)
+    velocity = expert(x_tau, tau, memory).velocity
+    return ((velocity - target) / expert.flow_scale).square().mean()
 
 
 def tau_grid(steps: int, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> Tensor:
@@ -96,7 +99,7 @@ class SampleResult(NamedTuple):
     """An Euler rollout. ``actions`` is x_K; the stacks are there when ``return_all`` was set."""
 
     actions: Tensor  # x_K [N, 64, 2]
-    xs: Tensor | None  # [K + 1, N, 64, 2]: x_0 (the noise) .. x_K
+    xs: Tensor | None  # [K + 1, N, 64, 2]: x_0 (expert.source(noise)) .. x_K
     velocities: Tensor | None  # [K, N, 64, 2]: the expert's v_k (before any correction)
     hidden: Tensor | None  # [K, N, 64, d]: the expert's final hidden states h_k
     corrections: Tensor | None  # [K, N, 64, 2]: the hook's dv_k (None without a hook)
@@ -127,7 +130,7 @@ def euler_sample(
     memory = context if isinstance(context, ContextMemory) else expert.encode_context(context)
     taus = tau_grid(steps, device=noise.device, dtype=noise.dtype)
     need_hidden = return_all or correction is not None
-    x = noise
+    x = expert.source(noise, memory)
     xs, vs, hs, dvs = [x], [], [], []
     for k in range(steps):
         tau_k = taus[k]
@@ -180,7 +183,7 @@ def best_of(
     per = max(1, max_rows // g)
     outs = []
     for start in range(0, b, per):
-        part = ContextMemory(tuple((k[start : start + per], v[start : start + per]) for k, v in memory.kv))
+        part = memory.rows(start, start + per)
         chunk = noise[start : start + per]
         out = euler_sample(
             expert, part, chunk.reshape(-1, *noise.shape[2:]), steps=steps, correction=correction

@@ -62,6 +62,7 @@ __all__ = [
     "NonFiniteLossError",
     "TensorContexts",
     "TrainResult",
+    "WithoutImages",
     "lr_factor",
     "batch_indices",
     "step_generator",
@@ -114,6 +115,32 @@ class TensorContexts:
         except KeyError as e:
             raise KeyError(f"window {e.args[0]} is not in the context source") from None
         return self._tokens[rows]
+
+
+class WithoutImages:
+    """A ContextSource with every token but the history span (the last `history` tokens) zeroed: the
+    vision ablation (evaluate a model blind) and the history-only models (train one blind)."""
+
+    def __init__(self, source: ContextSource, history: int):
+        if not 0 < history < source.n_tokens:
+            raise ValueError(f"history span of {history} tokens does not fit a context of {source.n_tokens}")
+        self.source, self.history = source, history
+
+    @property
+    def n_tokens(self) -> int:
+        return self.source.n_tokens
+
+    @property
+    def dim(self) -> int:
+        return self.source.dim
+
+    def __contains__(self, window_id: str) -> bool:
+        return window_id in self.source
+
+    def get(self, window_ids: Sequence[str]) -> Tensor:
+        z = self.source.get(window_ids).clone()
+        z[:, : -self.history] = 0.0
+        return z
 
 
 class NonFiniteLossError(RuntimeError):

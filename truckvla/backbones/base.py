@@ -194,6 +194,13 @@ def history_map_digest(dim: int) -> str:
     return hashlib.sha256(tokens.numpy().tobytes()).hexdigest()[:12]
 
 
+def history_from_tokens(tokens: Tensor) -> Tensor:
+    """The inverse of ``history_tokens``' raw channels: history tokens [B, 16, dim] -> (x, y, yaw, speed)
+    [B, 16, 4] in metres, radians and m/s (to the cache's fp16 precision). Every backbone ends z with
+    the history span, so an expert reads its own state from the last 16 tokens of its context."""
+    return tokens[..., :4].float() * torch.tensor(HISTORY_SCALES, dtype=torch.float32, device=tokens.device)
+
+
 def history_tokens(history: Tensor, dim: int) -> Tensor:
     """The fixed map of the 16 history poses to 16 tokens [B, 16, dim] (dim a multiple of 32, >= 64).
 

@@ -1,0 +1,124 @@
+"""One training run of an expert variant on the default workspace (issue 12's experiments).
+
+    python experiments/run_variant.py NAME --corpus car --steps 1000 [--init data/...] \
+        [--set prior=ctrv flow_scale=fitted ego_input=true] [--train ema_decay=0.999 lr=1e-3]
+
+Writes experiments/results/NAME.json: the validation curve, the selected step, CTRV on the same
+windows; also on the targeted val split for Base-like runs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+
+from stages.common import params
+from stages.runs import init_from, load_inputs, new_expert, split_windows
+from stages.tracking import Tracker, flatten
+from truckvla.baselines import ctrv_predict
+from truckvla.metrics import ade, scenario_equal_mean
+from truckvla.training import train_expert, validate
+
+OUT = Path("experiments/results")
+EXPERIMENT = "truckvla-experiments"  # MLflow experiment of these runs (apart from the study's)
+
+
+def _kv(items):
+    out = {}
+    for item in items or []:
+        k, v = item.split("=", 1)
+        out[k] = json.loads(v) if v[:1] in "0123456789-[{tf" and v not in ("ctrv", "fitted") else v
+    return out
+
+
+def ctrv_ade(ws) -> float:
+    t = torch.arange(16, dtype=torch.float64) * 0.1
+    pred = ctrv_predict(ws.history.double(), t.expand(len(ws), 16))
+    return scenario_equal_mean(ade(pred, ws.future.double()), ws.scenario_ids)
+
+
+TEMPS = (1.0, 0.5, 0.25, 0.0)
+
+
+@torch.no_grad()
+def temperature_ade(expert, ws, cache, seed, gamma, samples=4):
+    """Val ADE / lateral / longitudinal (scenario-equal, m) of `samples` rollouts from noise x gamma."""
+    from truckvla.actions import actions_to_trajectory
+    from truckvla.flow import best_of
+    expert.eval()
+    noise = torch.randn(len(ws), samples, 64, 2, generator=torch.Generator().manual_seed(seed)) * gamma
+    ctx = cache.get(list(ws.window_ids))
+    acts = best_of(expert, expert.encode_context(ctx), noise)
+    pred = actions_to_trajectory(acts, ws.v0[:, None])
+    gt = ws.future[:, None].expand_as(pred)
+    err = pred[..., :2] - gt[..., :2]
+    yaw = gt[..., 2]
+    lon = (err[..., 0] * yaw.cos() + err[..., 1] * yaw.sin()).abs().mean(-1).mean(1)
+    lat = (-err[..., 0] * yaw.sin() + err[..., 1] * yaw.cos()).abs().mean(-1).mean(1)
+    a = ade(pred, gt).mean(1)
+    return {k: round(scenario_equal_mean(v, ws.scenario_ids), 3) for k, v in
+            (("ade", a), ("lat", lat), ("lon", lon))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("name")
+    ap.add_argument("--corpus", default="car")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--init", default=None)
+    ap.add_argument("--set", nargs="*", help="ExpertConfig overrides")
+    ap.add_argument("--train", nargs="*", help="TrainConfig overrides")
+    ap.add_argument("--base-train", action="store_true", help="start from base.train (else sft.train)")
+    ap.add_argument("--zero-images", action="store_true", help="evaluate with the 64 image tokens zeroed")
+    a = ap.parse_args()
+    p = params()
+    inputs = load_inputs()
+    ecfg = replace(p.expert, **_kv(a.set))
+    tcfg = p.base.train if a.base_train or a.init is None else p.sft.train
+    tcfg = replace(tcfg, **{"steps": a.steps, "val_every": max(a.steps // 10, 1),
+                            "checkpoint_every": a.steps, **_kv(a.train)})
+    train = split_windows(inputs, a.corpus, "train")
+    val = split_windows(inputs, a.corpus, "val").spread(tcfg.val_max_windows)
+    if a.init:
+        expert, init = init_from(Path(a.init), ecfg, inputs.cache.dim, "an experiment run")
+    else:
+        expert, init = new_expert(ecfg, inputs.cache.dim, tcfg.seed), f"seed:{tcfg.seed}"
+        if ecfg.flow_scale == "fitted":
+            expert.fit_flow_scale(train.actions, inputs.cache.get(list(train.window_ids)))
+    t0 = time.perf_counter()
+    out_dir = Path("/tmp/exp/models") / a.name
+    run = Tracker(p.profile, experiment=EXPERIMENT).start_run(
+        a.name, params=flatten({"corpus": a.corpus, "init": a.init, "expert": asdict(ecfg), "train": asdict(tcfg)}),
+        tags={"experiment": "issue-12"})
+    res = train_expert(expert, train, val, inputs.cache, tcfg, out_dir, work_dir=out_dir / "ck",
+                       init=init, progress=False, desc=a.name, log=run)
+    truck = split_windows(inputs, "targeted", "val").spread(tcfg.val_max_windows)
+    truck_val = validate(expert, truck, inputs.cache, tcfg.val_seed, tcfg.val_samples)
+    out = {
+        "name": a.name, "corpus": a.corpus, "expert": asdict(ecfg), "train": asdict(tcfg),
+        "init": a.init, "best_step": res.best_step, "best_val": res.best_val, "history": res.history,
+        "ctrv_val": ctrv_ade(val), "truck_val": truck_val, "ctrv_truck_val": ctrv_ade(truck),
+        "wall_s": round(time.perf_counter() - t0, 1), "n_params": expert.n_params(),
+    }
+    out["temperature"] = {str(g): temperature_ade(expert, val, inputs.cache, tcfg.val_seed, g) for g in TEMPS}
+    out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)
+                                for g in TEMPS}
+    run.log_metrics({"selected/val_ade_6.4s": res.best_val["ade@6.4s"], "selected/step": res.best_step,
+                     "ctrv/val_ade_6.4s": out["ctrv_val"], "truck_val/ade_6.4s": truck_val["ade@6.4s"]}, tcfg.steps)
+    run.end("FINISHED")
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"{a.name}.json").write_text(json.dumps(out, indent=1) + "\n")
+    curve = " ".join(f"{h['step']}:{h['ade@6.4s']:.2f}" for h in res.history)
+    print(f"{a.name}: best {res.best_val['ade@6.4s']:.3f} @ {res.best_step} (CTRV {out['ctrv_val']:.3f}); "
+          f"truck val {truck_val['ade@6.4s']:.3f} (CTRV {out['ctrv_truck_val']:.3f}); {out['wall_s']} s; {curve}")
+    print("  temperature (val):", out["temperature"])
+    print("  temperature (truck val):", out["temperature_truck"])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
