@@ -12,10 +12,10 @@ synth:
   jpeg_quality: 85
   pose_jitter_s: 0.003
   workers: 0             # 0 = one process per CPU core
-  car:                   # Base pretraining corpus (car ego, car rig), all families
-    construction: 50
-    accident: 50
-    general: 100
+  car:                   # Base pretraining corpus (car ego, car rig), all families (docs/experiments.md: data scale)
+    construction: 250
+    accident: 250
+    general: 500
   targeted:              # the paper's targeted corpus: 229 scenarios
     accident: 138
     construction: 91
@@ -83,6 +83,9 @@ expert:                  # the flow-matching action expert (sized by bench/train
   ffn_mult: 4
   n_fourier: 8
   sample_steps: 10       # Euler steps K over flow time [0, 1]
+  prior: ctrv            # noise centred on the history's constant-turn-rate plan (none: N(0, I))
+  flow_scale: fitted     # per-waypoint noise scale = std of (x* - prior) on the Base corpus (unit: 1)
+  ego_input: true        # history poses feed every action token directly, not only via attention
 
 base:                    # the car-pretrained expert ("off-the-shelf" model)
   corpus: car
