@@ -37,8 +37,15 @@ ingest:
       front_wide: /camera/front_wide/compressed
       cross_right: /camera/cross_right/compressed
       front_tele: /camera/front_tele/compressed
-    pose: /ego/pose
+    pose:                # the ego pose (README "Your own MCAP logs" has ROS 2 examples)
+      topic: /ego/pose
+      kind: pose         # pose | odometry | transform (TF: chained from world_frame to vehicle_frame)
+      world_frame: world
+      vehicle_frame: base_link
+      time_source: header  # header | log_time: the clock every topic of the log is read by
+      static_topic: null # transform kind: static transforms, e.g. /tf_static
     metadata: scenario
+  scenario_table: null   # CSV/parquet sidecar: file or scenario_id -> family, vehicle[, corpus]
   window:
     rate_hz: 1.0
     history: 16

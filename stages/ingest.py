@@ -6,11 +6,13 @@ map and writes
   data/windows/images/<corpus>.parquet  image_id -> JPEG bytes of every referenced frame
   data/windows/ingest_report.json       files read, windows made, every rejection with its reason
 A bad file or window is rejected with a reason and the rest goes on; the stage fails only when
-nothing usable remains, or on the first rejection when `ingest.strict` is set.
+nothing usable remains, or on the first rejection when `ingest.strict` is set. Files are read in
+sorted order per corpus; a scenario_id seen before keeps its first file and rejects the later ones.
 """
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import time
 from pathlib import Path
@@ -22,7 +24,7 @@ from tqdm import tqdm
 from stages.common import StageError, params, run, workers, write_json
 from truckvla.config import IngestConfig
 from truckvla.logs.mcap_reader import LogError, read_log
-from truckvla.logs.topics import TopicMap
+from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.windows import LogWindows, Rejection, make_windows
 
 OUT = Path("data/windows")
@@ -30,26 +32,60 @@ IMAGE_SCHEMA = pa.schema([("image_id", pa.string()), ("jpeg", pa.binary())])
 RETRAIN_CORPORA = ("car", "targeted", "general")  # corpora new logs may join (the test corpus is held out)
 
 
-def topic_map(cfg: IngestConfig) -> TopicMap:
-    return TopicMap(cameras=dict(cfg.topics.cameras), pose=cfg.topics.pose, metadata=cfg.topics.metadata,
-                    scene=None)
-
-
 def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[str], int]:
-    """One log -> its windows, the reader's warnings (e.g. a truncated tail), and its size in bytes."""
+    """One log -> its windows, the reader's warnings (e.g. a damaged chunk), and its size in bytes."""
     path, corpus, cfg = job
-    size = Path(path).stat().st_size
+    size = Path(path).stat().st_size if Path(path).is_file() else 0
+    scenarios = scenario_table(cfg)
     try:
-        log = read_log(path, topic_map(cfg), read_scene=False)
+        log = read_log(path, cfg.topics.topic_map(), read_scene=False, scenarios=scenarios)
     except LogError as e:
         return LogWindows([], {}, [Rejection(path, str(e))]), [], size
     warnings = [f"{path}: {w}" for w in log.warnings]
+    hint = log.metadata.get("corpus")
+    if hint and hint != corpus:
+        reason = (f"{path}: metadata:corpus: {scenarios.path} puts it in corpus {hint!r}, but it is read as "
+                  f"corpus {corpus!r}: move the file to ingest.sources.{hint} or fix its row")
+        return LogWindows([], {}, [Rejection(path, reason)]), warnings, size
     return make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras)), warnings, size
+
+
+def scenario_table(cfg: IngestConfig) -> ScenarioTable | None:
+    """The sidecar table of `ingest.scenario_table` (read once per process), or None."""
+    if cfg.scenario_table is None:
+        return None
+    path = Path(cfg.scenario_table)
+    if not any(path.resolve().is_relative_to(Path(d).resolve()) for d in cfg.sources.values()):
+        raise StageError(f"ingest.scenario_table: {path} is outside every ingest.sources directory, so dvc "
+                         "would not rerun ingest when it changes; move it into one of them")
+    try:
+        return _load_table(str(path))
+    except ValueError as e:
+        raise StageError(f"ingest.scenario_table: {e}") from None
+
+
+@functools.cache
+def _load_table(path: str) -> ScenarioTable:
+    return ScenarioTable.load(path)
+
+
+def duplicate(found: LogWindows, path: str, first_file: dict[str, str]) -> LogWindows:
+    """`found`, or its rejection when another file already holds its scenario_id."""
+    if found.scenario_id is None:
+        return found
+    if found.scenario_id not in first_file:
+        first_file[found.scenario_id] = path
+        return found
+    reason = (f"{path}: metadata:scenario_id: scenario_id {found.scenario_id!r} is already taken by "
+              f"{first_file[found.scenario_id]} (the first file in sorted order wins); give each drive its "
+              "own scenario_id")
+    return LogWindows([], {}, [Rejection(path, reason)])
 
 
 def main() -> None:
     study = params()
     cfg = study.ingest
+    scenario_table(cfg)  # a bad table stops the stage before any file is read
     jobs, missing = [], []
     for corpus, directory in cfg.sources.items():
         if not Path(directory).is_dir():
@@ -67,12 +103,17 @@ def main() -> None:
     (OUT / "images").mkdir(parents=True, exist_ok=True)
     writers: dict[str, pq.ParquetWriter] = {}
     rows, rejections, warnings = [], [], []
+    first_file: dict[str, str] = {}  # scenario_id -> the file that holds it
+    image_formats: dict[str, int] = {}  # "jpeg" / "png" -> accepted files
     per_corpus = {c: {"files": 0, "windows": 0} for c in cfg.sources}
     n_bytes, start = 0, time.perf_counter()
     with multiprocessing.get_context("fork").Pool(workers(cfg.workers)) as pool:
         results = tqdm(pool.imap(ingest_file, jobs, chunksize=1), total=len(jobs), desc="ingest", unit="log")
-        for (_, corpus, _), (found, file_warnings, size) in zip(jobs, results, strict=True):
+        for (path, corpus, _), (found, file_warnings, size) in zip(jobs, results, strict=True):
             n_bytes += size
+            found = duplicate(found, path, first_file)
+            if found.rows:
+                image_formats[found.image_format] = image_formats.get(found.image_format, 0) + 1
             if cfg.strict and found.rejections:
                 raise StageError(f"ingest.strict is set and {found.rejections[0].file} was rejected: "
                                  f"{found.rejections[0].reason}")
@@ -100,6 +141,7 @@ def main() -> None:
         "per_corpus": per_corpus,
         "seconds": round(seconds, 2),
         "mb_read": round(n_bytes / 1e6, 2),
+        "image_formats": image_formats,
         "rejections": [r.__dict__ for r in rejections],
         "warnings": warnings,
     }

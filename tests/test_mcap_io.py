@@ -21,7 +21,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer
 
 from truckvla.logs.mcap_reader import LogError, RawLog, decode_jpeg, read_log
-from truckvla.logs.topics import DEFAULT_TOPICS, TopicMap, default_camera_topic
+from truckvla.logs.topics import DEFAULT_TOPICS, PoseSpec, TopicMap, default_camera_topic
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.mcap_writer import DEFAULT_START_NS, scenario_metadata, write_drive_mcap
 from truckvla.world.preview import preview_image, preview_png
@@ -108,7 +108,7 @@ def _write_poses(
                 )
             q = Quaternion(z=math.sin(yaw / 2), w=math.cos(yaw / 2))
             w.write_message(
-                topic_map.pose,
+                topic_map.pose.topic,
                 PoseInFrame(
                     timestamp=ts, frame_id="world", pose=Pose(position=Vector3(x=x, y=y), orientation=q)
                 ),
@@ -371,11 +371,11 @@ def test_non_monotonic_pose_timestamps(tmp_path):
     stamps[7] = stamps[5]
     poses = [(float(k), 0.0, 0.0) for k in range(20)]
     p = _write_poses(tmp_path / "m.mcap", stamps, poses)
-    with pytest.raises(LogError, match="not strictly increasing at message 7") as e:
+    with pytest.raises(LogError, match=f"two different poses stamped {stamps[5]} ns") as e:
         read_log(p)
     _assert_log_error(e, p, "/ego/pose")
     # The same file read by log_time (monotonic) is fine.
-    log = read_log(p, TopicMap(time_source="log_time"))
+    log = read_log(p, TopicMap(pose=PoseSpec(time_source="log_time")))
     assert np.allclose(np.diff(log.pose_t), 0.1)
 
 

@@ -30,6 +30,7 @@ def fake_log(duration=12.0, speed=20.0, yaw_rate=0.05, jitter=0.0, seed=0):
         pose_t=t, pose=pose,
         camera_t={c: cams for c in CAMERAS},
         camera_jpeg={c: [JPEG] * len(cams) for c in CAMERAS},
+        image_format={c: "jpeg" for c in CAMERAS},
     ), (speed, yaw_rate)
 
 

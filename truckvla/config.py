@@ -18,6 +18,8 @@ from typing import Any, Literal
 
 import yaml
 
+from truckvla.logs.topics import PoseSpec, TopicMap
+
 PROFILES = ("smoke", "default", "paper")
 
 
@@ -78,8 +80,14 @@ class SynthConfig:
 @dataclass(frozen=True)
 class TopicsConfig:
     cameras: dict[str, str]  # camera name (cross_left, front_wide, cross_right, front_tele) -> image topic
-    pose: str  # ego pose topic (foxglove.PoseInFrame)
+    pose: PoseSpec  # ego pose: topic, kind, world_frame, vehicle_frame, time_source, static_topic
     metadata: str  # name of the MCAP metadata record holding the scenario description
+
+    def __post_init__(self):
+        self.topic_map()  # the camera names are checked where they are defined
+
+    def topic_map(self) -> TopicMap:
+        return TopicMap(cameras=dict(self.cameras), pose=self.pose, metadata=self.metadata, scene=None)
 
 
 @dataclass(frozen=True)
@@ -106,6 +114,9 @@ class IngestConfig:
     window: WindowConfig
     strict: bool  # fail the stage on the first rejected file instead of skipping it
     workers: int  # processes; 0 = one per CPU core
+    # CSV/parquet: log file name or scenario_id -> family, vehicle (truckvla.logs.scenarios); inside a source
+    # directory, so that dvc reruns ingest when it changes. None: every log carries a scenario record.
+    scenario_table: str | None = None
 
     def __post_init__(self):
         missing = {"car", "targeted", "general", "test"} - set(self.sources)

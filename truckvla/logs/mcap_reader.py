@@ -1,60 +1,60 @@
-"""Read one drive log (MCAP, foxglove protobuf schemas) into a `RawLog`, or say why it is unusable.
+"""Read one drive log (MCAP: foxglove protobuf or ROS 2) into a `RawLog`, or say why it is unusable.
 
-Reading uses the mcap library's indexed reader (summary + chunk indexes) with the protobuf decoder
-factory of mcap-protobuf-support. Every problem is a `LogError` naming the file, the topic (or
-metadata field) and what to do about it.
+Reading uses the mcap library's indexed reader (summary + chunk indexes). Each channel's decoder is
+chosen from its message encoding and schema (protobuf: mcap-protobuf-support; cdr/ros2msg:
+mcap-ros2-support), so both kinds of log take the same path from here on. Every problem is a
+`LogError` naming the file, the topic (or metadata field) and what to do about it.
 
-Truncated files (a recorder that crashed, a copy cut short: the footer or summary is missing or
-unreadable, or a chunk is cut off) are read a second way, as a plain record stream from the start,
-keeping every complete chunk up to the damage. Such a log is accepted, flagged `truncated=True`
-with a warning, when what was recovered passes every check below (all camera topics, the pose
-topic, the scenario metadata, usable poses); otherwise the LogError says that the file is
-truncated and what is missing. Pass `allow_truncated=False` to reject every truncated file.
+Damage: a chunk that fails its CRC or does not decompress is skipped, the intact chunks around it
+are read through the chunk index, and the log_time range it held is recorded (`RawLog.lost`, and a
+warning). Files whose footer or summary is missing or unreadable (a recorder that crashed, a copy cut
+short) are read a second way, as a plain record stream from the start, keeping every complete chunk
+up to the damage. Such a log is accepted, flagged `truncated=True` with a warning, when what was
+recovered passes every check below (all camera topics, the pose, the scenario metadata); otherwise the
+LogError says that the file is damaged and what is missing. `allow_truncated=False` rejects both.
 
-Times: stamps are the messages' own header stamps (`TopicMap.time_source="header"`; log_time where
-a stamp is unset) or their log_time, converted to seconds relative to `RawLog.t0_ns`, the earliest
-camera frame stamp. Poses may therefore start a few ms before 0 when their stamps jitter.
+Times: every topic is read by `PoseSpec.time_source` (the messages' own header stamps, log_time where
+a stamp is unset; or log_time) and ordered by it before any check, converted to seconds relative to
+`RawLog.t0_ns`, the earliest camera frame stamp. Poses may start a few ms before 0 when stamps jitter.
+
+Scenario metadata comes from the MCAP metadata record (`TopicMap.metadata`) and/or a sidecar table
+(`truckvla.logs.scenarios.ScenarioTable`); values the two disagree on reject the file.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
 import cv2
 import numpy as np
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap_protobuf.decoder import DecoderFactory
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
+from truckvla.logs.errors import LogError
+from truckvla.logs.messages import image_of, proto_stamp_ns, schema_name
+from truckvla.logs.poses import ego_poses
+from truckvla.logs.scenarios import ScenarioTable, scenario_metadata
 from truckvla.logs.topics import (
-    CAMERA_SCHEMA,
+    CAMERA_SCHEMAS,
     CAMERAS,
     DEFAULT_TOPICS,
-    POSE_SCHEMAS,
-    REQUIRED_METADATA_KEYS,
+    POSE_KINDS,
     SCENE_SCHEMA,
     TopicMap,
 )
 
+__all__ = ["LogError", "RawLog", "SceneSnapshot", "decode_jpeg", "read_log", "scene_snapshot"]
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECOVER_HINT = "repair it with `mcap recover` (mcap CLI) or copy it again from the recorder"
-
-
-class LogError(ValueError):
-    """A log that cannot be used: `path`, the `topic` (or "metadata:<record>.<key>", "<file>") and why."""
-
-    def __init__(self, path, topic: str | None, reason: str):
-        self.path = str(path)
-        self.topic = topic or "<file>"
-        self.reason = reason
-        super().__init__(f"{self.path}: {self.topic}: {reason}")
-
-    def __reduce__(self):
-        return (type(self), (self.path, self.topic, self.reason))
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class SceneSnapshot:
 @dataclass(frozen=True)
 class RawLog:
     path: Path
-    metadata: dict[str, str]  # the scenario record (TopicMap.metadata)
+    metadata: dict[str, str]  # the scenario: the metadata record and/or the sidecar row
     pose_t: np.ndarray  # (N,) seconds from t0_ns, strictly increasing
     pose: np.ndarray  # (N, 3) x, y, yaw (yaw from the quaternion, in (-pi, pi])
     camera_t: dict[str, np.ndarray]  # camera -> (M,) seconds from t0_ns, strictly increasing
@@ -80,8 +80,10 @@ class RawLog:
     scene_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) seconds
     scene: tuple[SceneSnapshot, ...] = ()
     records: dict[str, dict[str, str]] = field(default_factory=dict)  # every metadata record by name
-    truncated: bool = False
+    truncated: bool = False  # part of the file could not be read (see `lost` and `warnings`)
     warnings: tuple[str, ...] = ()
+    image_format: dict[str, str] = field(default_factory=dict)  # camera -> "jpeg" or "png"
+    lost: tuple[tuple[int, int], ...] = ()  # log_time ranges (ns) of damaged chunks that were skipped
 
     @property
     def duration_s(self) -> float:
@@ -102,6 +104,7 @@ class _Collected:
         default_factory=dict
     )  # topic -> [(log_time, decoded)]
     error: str | None = None  # why a stream read stopped early
+    lost: list[tuple[int, int, str]] = field(default_factory=list)  # damaged chunks: log_time range, why
 
 
 class _NeedsStream(Exception):
@@ -109,27 +112,30 @@ class _NeedsStream(Exception):
 
 
 def _decode_all(path, raw: list[tuple[Schema | None, Channel, Message]], out: _Collected) -> None:
-    factory = DecoderFactory()
+    factories = (ProtobufDecoders(), Ros2Decoders())
     decoders: dict[int, object] = {}
     for schema, channel, message in raw:
         dec = decoders.get(channel.id)
         if dec is None:
             try:
-                dec = factory.decoder_for(channel.message_encoding, schema)
-            except Exception as e:  # a broken FileDescriptorSet
+                dec = next(
+                    filter(None, (f.decoder_for(channel.message_encoding, schema) for f in factories)), None
+                )
+            except Exception as e:  # a broken FileDescriptorSet or message definition
                 raise LogError(
                     path,
                     channel.topic,
-                    f"its protobuf schema cannot be loaded ({e}); the "
-                    "recorder wrote a bad schema record: re-record or re-export the log",
+                    f"its {channel.message_encoding} schema "
+                    f"{getattr(schema, 'name', None)!r} cannot be loaded ({type(e).__name__}: {e}); "
+                    "the recorder wrote a bad schema record: re-record or re-export the log",
                 ) from e
             if dec is None:
                 raise LogError(
                     path,
                     channel.topic,
                     f"message encoding {channel.message_encoding!r} with schema "
-                    f"{getattr(schema, 'name', None)!r} is not protobuf; this reader needs foxglove "
-                    "protobuf schemas: convert the log (e.g. with the foxglove SDK)",
+                    f"encoding {getattr(schema, 'encoding', None)!r} is neither protobuf nor ROS 2 "
+                    "(cdr + ros2msg); convert the log (e.g. with the foxglove SDK or `mcap convert`)",
                 )
             decoders[channel.id] = dec
         try:
@@ -146,6 +152,7 @@ def _decode_all(path, raw: list[tuple[Schema | None, Channel, Message]], out: _C
 
 
 def _read_indexed(path, f: BinaryIO, wanted: set[str]) -> _Collected:
+    """Chunk by chunk through the chunk index; a damaged chunk is recorded in `lost` and skipped."""
     try:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
@@ -156,14 +163,29 @@ def _read_indexed(path, f: BinaryIO, wanted: set[str]) -> _Collected:
     out = _Collected()
     for ch in summary.channels.values():
         sch = summary.schemas.get(ch.schema_id)
-        out.channels[ch.topic] = sch.name if sch is not None else ""
+        out.channels[ch.topic] = schema_name(sch.name) if sch is not None else ""
     try:
         for rec in reader.iter_metadata():
             out.metadata[rec.name] = dict(rec.metadata)
-        topics = sorted(wanted & set(out.channels))
-        raw = list(reader.iter_messages(topics=topics, log_time_order=True)) if topics else []
     except Exception as e:
-        raise _NeedsStream(f"damaged data ({type(e).__name__}: {e})") from e
+        raise _NeedsStream(f"damaged metadata ({type(e).__name__}: {e})") from e
+    ids = {i for i, ch in summary.channels.items() if ch.topic in wanted}
+    raw = []
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if index.message_index_offsets and not ids & set(index.message_index_offsets):
+            continue
+        try:
+            f.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
+            records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+        except Exception as e:
+            out.lost.append((index.message_start_time, index.message_end_time, f"{type(e).__name__}: {e}"))
+            continue
+        for rec in records:
+            if isinstance(rec, Message) and rec.channel_id in ids:
+                ch = summary.channels[rec.channel_id]
+                raw.append((summary.schemas.get(ch.schema_id), ch, rec))
+    if out.lost and not raw:
+        raise _NeedsStream(f"every chunk is damaged ({out.lost[0][2]})")
     _decode_all(path, raw, out)
     return out
 
@@ -182,7 +204,7 @@ def _read_stream(path, f: BinaryIO, size: int, wanted: set[str]) -> _Collected:
             elif isinstance(rec, Channel):
                 channels[rec.id] = rec
                 sch = schemas.get(rec.schema_id)
-                out.channels.setdefault(rec.topic, sch.name if sch is not None else "")
+                out.channels.setdefault(rec.topic, schema_name(sch.name) if sch is not None else "")
             elif isinstance(rec, Message):
                 ch = channels.get(rec.channel_id)
                 if ch is not None and ch.topic in wanted:
@@ -195,37 +217,8 @@ def _read_stream(path, f: BinaryIO, size: int, wanted: set[str]) -> _Collected:
         out.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
     if not complete and out.error is None:
         out.error = "no footer"
-    raw.sort(key=lambda r: r[2].log_time)
     _decode_all(path, raw, out)
     return out
-
-
-def _stamp_ns(msg, log_time: int, time_source: str) -> int:
-    if time_source == "header" and msg.HasField("timestamp"):
-        ns = int(msg.timestamp.seconds) * 1_000_000_000 + int(msg.timestamp.nanos)
-        if ns:
-            return ns
-    return int(log_time)
-
-
-def _pose_of(msg, schema: str, child: str | None):
-    """(pose-like with position/orientation or translation/rotation, header source) or None to skip."""
-    if schema == "foxglove.PoseInFrame":
-        return msg.pose.position, msg.pose.orientation, msg
-    if schema == "foxglove.PosesInFrame":
-        return (msg.poses[0].position, msg.poses[0].orientation, msg) if len(msg.poses) else None
-    if schema == "foxglove.Odometry":
-        return msg.pose.position, msg.pose.orientation, msg
-    if schema == "foxglove.FrameTransform":
-        if child is not None and msg.child_frame_id != child:
-            return None
-        return msg.translation, msg.rotation, msg
-    if schema == "foxglove.FrameTransforms":
-        for tf in msg.transforms:
-            if child is None or tf.child_frame_id == child:
-                return tf.translation, tf.rotation, tf
-        return None
-    return None
 
 
 def _yaw(qx, qy, qz, qw) -> np.ndarray:
@@ -238,134 +231,89 @@ def _topics_hint(c: _Collected) -> str:
     return f"topics in the file: [{shown}]" if names else "the file has no channels"
 
 
-def _poses(path, c: _Collected, tm: TopicMap) -> tuple[np.ndarray, np.ndarray]:
-    topic = tm.pose
+def _messages(path, c: _Collected, topic: str, what: str, key: str, schemas) -> tuple[str, list]:
+    """(schema, [(log_time, decoded)]) of a required topic, or the LogError saying what to set."""
     msgs = c.messages.get(topic)
     if not msgs:
-        what = "has no messages" if topic in c.channels else "not found"
+        state = "has no messages" if topic in c.channels else "not found"
         raise LogError(
-            path,
-            topic,
-            f"pose topic {what} ({_topics_hint(c)}); set ingest.topics.pose to the "
-            "topic carrying the ego vehicle-control-point pose",
+            path, topic, f"{what} topic {state} ({_topics_hint(c)}); set {key} to the topic carrying it"
         )
     schema = c.channels.get(topic, "")
-    if schema not in POSE_SCHEMAS:
+    if schema not in schemas:
         raise LogError(
             path,
             topic,
-            f"schema {schema or 'none'!r} is not a pose; expected one of "
-            f"{', '.join(POSE_SCHEMAS)}: point ingest.topics.pose at the ego pose topic",
+            f"{what} topic has schema {schema or 'none'!r}, expected one of "
+            f"{', '.join(schemas)}; point {key} at the right topic",
         )
-    t = np.empty(len(msgs), dtype=np.int64)
-    vals = np.empty((len(msgs), 6))
-    k = 0
-    for log_time, msg in msgs:
-        got = _pose_of(msg, schema, tm.pose_child_frame)
-        if got is None:
-            continue
-        p, q, header = got
-        t[k] = _stamp_ns(header, log_time, tm.time_source)
-        vals[k] = (p.x, p.y, q.x, q.y, q.z, q.w)
-        k += 1
-    t, vals = t[:k], vals[:k]
-    if k < 2:
-        raise LogError(
-            path,
-            topic,
-            f"only {k} usable pose message(s); need at least 2 (for FrameTransform "
-            "topics check ingest.topics pose_child_frame)",
-        )
-    bad = ~np.isfinite(vals).all(1)
-    if bad.any():
-        j = int(np.argmax(bad))
-        raise LogError(
-            path,
-            f"{topic}.pose",
-            f"pose {j} (log_time {msgs[j][0]}) has NaN/inf position or "
-            f"orientation ({int(bad.sum())} such poses); drop or repair those messages",
-        )
-    qn = np.sqrt((vals[:, 2:] ** 2).sum(1))
-    if (qn < 1e-9).any():
-        j = int(np.argmax(qn < 1e-9))
-        raise LogError(
-            path,
-            f"{topic}.pose.orientation",
-            f"pose {j} has a zero quaternion (orientation unset); "
-            "the recorder must write the vehicle's heading",
-        )
-    dt = np.diff(t)
-    if (dt <= 0).any():
-        j = int(np.argmax(dt <= 0)) + 1
-        raise LogError(
-            path,
-            topic,
-            f"pose timestamps are not strictly increasing at message {j} "
-            f"({t[j]} ns after {t[j - 1]} ns); fix the recorder's clock, or set the topic map's "
-            "time_source to 'log_time' if only the header stamps are wrong",
-        )
-    q = vals[:, 2:] / qn[:, None]
-    yaw = _yaw(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
-    return t, np.stack([vals[:, 0], vals[:, 1], yaw], axis=1)
+    return schema, msgs
 
 
-def _cameras(path, c: _Collected, tm: TopicMap) -> tuple[dict[str, np.ndarray], dict[str, list[bytes]]]:
-    stamps, jpeg = {}, {}
+def _poses(path, c: _Collected, tm: TopicMap, warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    spec = tm.pose
+    schema, msgs = _messages(path, c, spec.topic, "pose", "ingest.topics.pose.topic", POSE_KINDS[spec.kind])
+    static_schema, static_msgs = None, []
+    if spec.static_topic and c.messages.get(spec.static_topic):
+        static_schema, static_msgs = _messages(
+            path,
+            c,
+            spec.static_topic,
+            "static transform",
+            "ingest.topics.pose.static_topic",
+            POSE_KINDS["transform"],
+        )
+    return ego_poses(path, spec, schema, msgs, static_schema, static_msgs, warnings)
+
+
+def _image_format(path, topic: str, cam: str, fmt: str) -> str:
+    fmt_l = fmt.lower()
+    if "png" in fmt_l:
+        return "png"
+    if "jpeg" in fmt_l or "jpg" in fmt_l:
+        return "jpeg"
+    raise LogError(
+        path,
+        topic,
+        f"camera '{cam}' frames are {fmt!r}; ingest takes JPEG or PNG compressed images: "
+        "re-export the camera topic as JPEG",
+    )
+
+
+def _cameras(path, c: _Collected, tm: TopicMap):
+    stamps, data, formats = {}, {}, {}
     for cam in CAMERAS:
         topic = tm.camera_topic(cam)
-        msgs = c.messages.get(topic)
-        if not msgs:
-            what = "has no messages" if topic in c.channels else "not found"
-            raise LogError(
-                path,
-                topic,
-                f"camera '{cam}' topic {what} ({_topics_hint(c)}); set "
-                f"ingest.topics.cameras.{cam} to the topic carrying that camera's images",
-            )
-        schema = c.channels.get(topic, "")
-        if schema != CAMERA_SCHEMA:
-            raise LogError(
-                path,
-                topic,
-                f"camera '{cam}' topic has schema {schema or 'none'!r}, expected "
-                f"{CAMERA_SCHEMA}; point ingest.topics.cameras.{cam} at the compressed image topic",
-            )
-        t = np.array([_stamp_ns(m, lt, tm.time_source) for lt, m in msgs], dtype=np.int64)
+        schema, msgs = _messages(
+            path, c, topic, f"camera '{cam}'", f"ingest.topics.cameras.{cam}", CAMERA_SCHEMAS
+        )
+        images = [image_of(m, schema) for _, m in msgs]
+        t = np.array(
+            [
+                im.stamp_ns if tm.time_source == "header" and im.stamp_ns else lt
+                for im, (lt, _) in zip(images, msgs, strict=True)
+            ],
+            dtype=np.int64,
+        )
+        order = np.argsort(t, kind="stable")
+        t = t[order]
         dt = np.diff(t)
         if (dt <= 0).any():
             j = int(np.argmax(dt <= 0)) + 1
             raise LogError(
                 path,
                 topic,
-                f"camera '{cam}' timestamps are not strictly increasing at frame {j} "
-                f"({t[j]} ns after {t[j - 1]} ns); fix the recorder's clock or set the topic map's "
-                "time_source to 'log_time'",
+                f"camera '{cam}' has two frames stamped {t[j]} ns (frames {j - 1} and {j} "
+                f"in time order); fix the recorder's clock, or set ingest.topics.pose.time_source to "
+                "'log_time' if only the header stamps are wrong",
             )
-        stamps[cam] = t
-        jpeg[cam] = [bytes(m.data) for _, m in msgs]
-    return stamps, jpeg
-
-
-def _metadata(path, c: _Collected, tm: TopicMap) -> dict[str, str]:
-    rec = c.metadata.get(tm.metadata)
-    if rec is None:
-        have = sorted(c.metadata) or "none"
-        raise LogError(
-            path,
-            f"metadata:{tm.metadata}",
-            f"no '{tm.metadata}' metadata record (records: {have}); "
-            f"add one with keys {', '.join(REQUIRED_METADATA_KEYS)} (e.g. `mcap add metadata`), or "
-            "set ingest.topics.metadata to the record's name",
-        )
-    for key in REQUIRED_METADATA_KEYS:
-        if not rec.get(key):
+        kinds = {_image_format(path, topic, cam, images[i].format) for i in order}
+        if len(kinds) > 1:
             raise LogError(
-                path,
-                f"metadata:{tm.metadata}.{key}",
-                f"the '{tm.metadata}' metadata record has no "
-                f"'{key}'; add it (required keys: {', '.join(REQUIRED_METADATA_KEYS)})",
+                path, topic, f"camera '{cam}' mixes {sorted(kinds)} frames; re-export it in one format"
             )
-    return dict(rec)
+        stamps[cam], data[cam], formats[cam] = t, [images[i].data for i in order], kinds.pop()
+    return stamps, data, formats
 
 
 def scene_snapshot(msg, log_time: int = 0, time_source: str = "header") -> tuple[int, SceneSnapshot]:
@@ -374,7 +322,7 @@ def scene_snapshot(msg, log_time: int = 0, time_source: str = "header") -> tuple
     ns = None
     for ent in msg.entities:
         if ns is None and ent.HasField("timestamp"):
-            ns = _stamp_ns(ent, log_time, time_source)
+            ns = (time_source == "header" and proto_stamp_ns(ent)) or int(log_time)
         for cube in ent.cubes:
             o = cube.pose.orientation
             yaw = float(_yaw(o.x, o.y, o.z, o.w)) if (o.x or o.y or o.z or o.w) else 0.0
@@ -411,26 +359,31 @@ def _scene(c: _Collected, tm: TopicMap, t0_ns: int, warnings: list[str]) -> tupl
     return np.array(times), tuple(snaps)
 
 
-def read_log(
-    path, topic_map: TopicMap = DEFAULT_TOPICS, *, allow_truncated: bool = True, read_scene: bool = True
-) -> RawLog:
-    """Read the cameras, poses, scenario metadata (and scene, if any) of one MCAP log.
-
-    Raises LogError for an empty, non-MCAP or unusable file (see the module docstring).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise LogError(path, None, "file not found (or not a regular file); check ingest.sources")
-    size = path.stat().st_size
-    if size == 0:
-        raise LogError(
-            path,
-            None,
-            "empty file (0 bytes): the recording or copy never completed; copy it again "
-            "or remove it from the log directory",
+def _open_problem(path: Path) -> str | None:
+    """Why `path` cannot be read as a file, or None."""
+    if path.is_symlink() and not path.exists():
+        return (
+            f"dangling symlink (it points to {os.readlink(path)!r}, which does not exist); fix or remove "
+            "the link in the log directory"
         )
-    wanted = set(topic_map.topics) - ({topic_map.scene} if not read_scene else set())
-    warnings: list[str] = []
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return "file not found; check ingest.sources"
+    except OSError as e:
+        why = f"{type(e).__name__}: {e.strerror or e}"
+        return f"cannot stat the file ({why}); check ingest.sources and the permissions"
+    if not path.is_file():
+        return "not a regular file; remove it from the log directory"
+    if st.st_size == 0:
+        return (
+            "empty file (0 bytes): the recording or copy never completed; copy it again or remove it from "
+            "the log directory"
+        )
+    return None
+
+
+def _read(path: Path, wanted: set[str]) -> _Collected:
     with open(path, "rb") as f:
         head = f.read(len(MCAP_MAGIC))
         if head != MCAP_MAGIC:
@@ -442,32 +395,66 @@ def read_log(
             )
         try:
             f.seek(0)
-            c = _read_indexed(path, f, wanted)
+            return _read_indexed(path, f, wanted)
         except _NeedsStream as why:
             f.seek(0)
-            c = _read_stream(path, f, size, wanted)
+            c = _read_stream(path, f, path.stat().st_size, wanted)
             if c.error is not None:
                 c.error = f"{why}; stream read stopped at: {c.error}"
-    truncated = c.error is not None
-    if truncated:
-        if not allow_truncated:
-            raise LogError(path, None, f"truncated or damaged MCAP ({c.error}); {_RECOVER_HINT}")
+            return c
+
+
+def read_log(
+    path,
+    topic_map: TopicMap = DEFAULT_TOPICS,
+    *,
+    allow_truncated: bool = True,
+    read_scene: bool = True,
+    scenarios: ScenarioTable | None = None,
+) -> RawLog:
+    """Read the cameras, poses, scenario metadata (and scene, if any) of one MCAP log.
+
+    scenarios: a sidecar table giving the scenario of logs without (or with an incomplete) metadata record.
+    Raises LogError for a missing, empty, non-MCAP or unusable file (see the module docstring).
+    """
+    path = Path(path)
+    problem = _open_problem(path)
+    if problem:
+        raise LogError(path, None, problem)
+    wanted = set(topic_map.topics) - ({topic_map.scene} if not read_scene else set())
+    try:
+        c = _read(path, wanted)
+    except OSError as e:
+        raise LogError(
+            path, None, f"cannot read the file ({type(e).__name__}: {e}); check permissions"
+        ) from None
+    warnings: list[str] = []
+    damage = c.error or (f"{len(c.lost)} damaged chunk(s): {c.lost[0][2]}" if c.lost else None)
+    if damage and not allow_truncated:
+        raise LogError(path, None, f"truncated or damaged MCAP ({damage}); {_RECOVER_HINT}")
+    if c.error:
         n = sum(len(v) for v in c.messages.values())
         warnings.append(f"truncated or damaged MCAP ({c.error}): kept the {n} messages before the damage")
     try:
-        metadata = _metadata(path, c, topic_map)
-        cam_ns, jpeg = _cameras(path, c, topic_map)
-        pose_ns, pose = _poses(path, c, topic_map)
+        metadata = scenario_metadata(path, c.metadata, topic_map.metadata, scenarios, warnings)
+        cam_ns, jpeg, formats = _cameras(path, c, topic_map)
+        pose_ns, pose = _poses(path, c, topic_map, warnings)
     except LogError as e:
-        if truncated:
+        if damage:
             raise LogError(
                 path,
                 e.topic,
-                f"{e.reason} [the file is truncated or damaged ({c.error}) and what "
-                f"could be read is not usable: {_RECOVER_HINT}]",
+                f"{e.reason} [the file is truncated or damaged ({damage}) and what could "
+                f"be read is not usable: {_RECOVER_HINT}]",
             ) from None
         raise
     t0 = int(min(int(v[0]) for v in cam_ns.values()))
+    for start, end, why in c.lost:
+        warnings.append(
+            f"damaged chunk skipped ({why}): messages logged {(start - t0) / 1e9:.2f} s .. "
+            f"{(end - t0) / 1e9:.2f} s (log_time {start} .. {end} ns) are lost; the windows that need "
+            f"them are rejected, the rest of the file is read; {_RECOVER_HINT}"
+        )
     scene_t, scene = _scene(c, topic_map, t0, warnings) if read_scene else (np.zeros(0), ())
     return RawLog(
         path=path,
@@ -480,8 +467,10 @@ def read_log(
         scene_t=scene_t,
         scene=scene,
         records={k: dict(v) for k, v in c.metadata.items()},
-        truncated=truncated,
+        truncated=damage is not None,
         warnings=tuple(warnings),
+        image_format=formats,
+        lost=tuple((start, end) for start, end, _ in c.lost),
     )
 
 

@@ -8,21 +8,23 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
+from typing import Literal
 
 CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")  # the rig every log must carry
 # The values of the scenario record's family and vehicle that the study knows (others are warned about).
 FAMILIES = ("construction", "accident", "general")
 VEHICLES = ("truck", "car")
 
-CAMERA_SCHEMA = "foxglove.CompressedImage"
-# Pose schemas the reader understands (the writer uses PoseInFrame).
-POSE_SCHEMAS = (
-    "foxglove.PoseInFrame",
-    "foxglove.PosesInFrame",
-    "foxglove.FrameTransform",
-    "foxglove.FrameTransforms",
-    "foxglove.Odometry",
-)
+# Image schemas by encoding: foxglove protobuf and ROS 2 (ros2msg; "pkg/Type" is read as "pkg/msg/Type").
+CAMERA_SCHEMAS = ("foxglove.CompressedImage", "sensor_msgs/msg/CompressedImage")
+# Pose message kinds -> the schemas of each kind the reader understands. "pose": a pose in the world
+# frame (PosesInFrame: its first pose); "odometry": frame_id = world, child/body frame = vehicle;
+# "transform": parent -> child transforms, chained from the world frame to the vehicle frame.
+POSE_KINDS = {
+    "pose": ("foxglove.PoseInFrame", "foxglove.PosesInFrame", "geometry_msgs/msg/PoseStamped"),
+    "odometry": ("foxglove.Odometry", "nav_msgs/msg/Odometry"),
+    "transform": ("foxglove.FrameTransform", "foxglove.FrameTransforms", "tf2_msgs/msg/TFMessage"),
+}
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 # Keys of the scenario metadata record: written for every synthetic log; the reader requires
 # REQUIRED_METADATA_KEYS (world_seed and duration_s only exist for synthetic drives).
@@ -39,29 +41,59 @@ def _default_cameras() -> tuple[tuple[str, str], ...]:
 
 
 @dataclass(frozen=True)
+class PoseSpec:
+    """Where and how a log carries the ego vehicle-control-point pose (params `ingest.topics.pose`).
+
+    topic: the pose topic (~10 Hz or faster); kind: one of `POSE_KINDS`.
+    world_frame: the fixed frame the poses are expressed in ("world", "map", "odom").
+    vehicle_frame: the vehicle's frame: the child frame of odometry and of the transform chain
+        (other transforms on the topic, e.g. sensor mounts, are ignored); a pose-kind message must
+        not be expressed in it.
+    time_source: the clock every topic of the log is read by: "header" (each message's own stamp;
+        log_time where it is unset) or "log_time" (the recorder's receive time).
+    static_topic: transform kind: the topic of static transforms (ROS 2: "/tf_static"), or None.
+    """
+
+    topic: str = "/ego/pose"
+    kind: Literal["pose", "odometry", "transform"] = "pose"
+    world_frame: str = "world"
+    vehicle_frame: str = "base_link"
+    time_source: Literal["header", "log_time"] = "header"
+    static_topic: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in POSE_KINDS:
+            raise ValueError(f"kind: expected one of {list(POSE_KINDS)}, got {self.kind!r}")
+        if self.time_source not in ("header", "log_time"):
+            raise ValueError(f"time_source: expected 'header' or 'log_time', got {self.time_source!r}")
+        for key in ("topic", "world_frame", "vehicle_frame"):
+            if not isinstance(getattr(self, key), str) or not getattr(self, key):
+                raise ValueError(f"{key}: must be a non-empty string, got {getattr(self, key)!r}")
+        if self.world_frame == self.vehicle_frame:
+            raise ValueError(f"vehicle_frame: must differ from world_frame (both {self.world_frame!r})")
+        if self.static_topic is not None and self.kind != "transform":
+            raise ValueError(
+                f"static_topic: only transform poses have static transforms (kind is {self.kind!r})"
+            )
+
+
+@dataclass(frozen=True)
 class TopicMap:
     """Topic names and conventions of one family of logs (hashable, picklable).
 
-    cameras: camera name (one of `CAMERAS`) -> topic carrying foxglove.CompressedImage; a mapping
-        may be passed, it is stored as a tuple of pairs in `CAMERAS` order.
-    pose: topic of the ego vehicle-control-point pose (one of `POSE_SCHEMAS`), at ~10 Hz.
+    cameras: camera name (one of `CAMERAS`) -> topic carrying compressed images (`CAMERA_SCHEMAS`);
+        a mapping may be passed, it is stored as a tuple of pairs in `CAMERAS` order.
+    pose: the ego pose (`PoseSpec`; a topic name alone means a foxglove.PoseInFrame in "world").
     scene: optional foxglove.SceneUpdate ground truth (None: not written / not read).
     metadata: name of the MCAP metadata record describing the scenario.
-    frame_id: the fixed frame poses and scene entities are expressed in.
-    pose_child_frame: for FrameTransform(s) pose topics, the child frame that is the ego VCP
-        (None: any / the first transform of each message).
-    time_source: "header" (the message's own timestamp; log_time where it is unset) or "log_time".
     image_format: CompressedImage.format written for camera frames.
     scene_hz: how often the writer publishes the SceneUpdate (it is bulky and mostly static).
     """
 
     cameras: tuple[tuple[str, str], ...] | Mapping[str, str] = field(default_factory=_default_cameras)
-    pose: str = "/ego/pose"
+    pose: PoseSpec | str = field(default_factory=PoseSpec)
     scene: str | None = "/scene/objects"
     metadata: str = "scenario"
-    frame_id: str = "world"
-    pose_child_frame: str | None = None
-    time_source: str = "header"
     image_format: str = "jpeg"
     scene_hz: float = 2.0
 
@@ -69,15 +101,26 @@ class TopicMap:
         cams = dict(self.cameras)
         unknown = sorted(set(cams) - set(CAMERAS))
         if unknown:
-            raise ValueError(f"TopicMap.cameras: unknown camera(s) {unknown}; expected names from {CAMERAS}")
+            raise ValueError(f"cameras: unknown camera(s) {unknown}; expected names from {CAMERAS}")
         missing = [c for c in CAMERAS if c not in cams]
         if missing:
-            raise ValueError(f"TopicMap.cameras: no topic for camera(s) {missing}")
+            raise ValueError(f"cameras: no topic for camera(s) {missing}")
         object.__setattr__(self, "cameras", tuple((c, str(cams[c])) for c in CAMERAS))
-        if self.time_source not in ("header", "log_time"):
-            raise ValueError(f"TopicMap.time_source must be 'header' or 'log_time', not {self.time_source!r}")
+        if isinstance(self.pose, str):
+            object.__setattr__(self, "pose", PoseSpec(topic=self.pose))
+        elif isinstance(self.pose, Mapping):
+            unknown = sorted(set(self.pose) - {f.name for f in fields(PoseSpec)})
+            if unknown:
+                raise ValueError(
+                    f"pose: unknown key(s) {unknown}; expected some of {[f.name for f in fields(PoseSpec)]}"
+                )
+            object.__setattr__(self, "pose", PoseSpec(**self.pose))
         if not self.scene_hz > 0:
-            raise ValueError("TopicMap.scene_hz must be positive")
+            raise ValueError("scene_hz: must be positive")
+
+    @property
+    def time_source(self) -> str:
+        return self.pose.time_source
 
     @property
     def camera_topics(self) -> dict[str, str]:
@@ -88,8 +131,9 @@ class TopicMap:
 
     @property
     def topics(self) -> tuple[str, ...]:
-        """Every topic of the map (cameras, pose, then the scene if any)."""
-        out = tuple(t for _, t in self.cameras) + (self.pose,)
+        """Every topic of the map (cameras, pose, static transforms and the scene if any)."""
+        out = tuple(t for _, t in self.cameras) + (self.pose.topic,)
+        out += (self.pose.static_topic,) if self.pose.static_topic else ()
         return out + ((self.scene,) if self.scene else ())
 
     @classmethod
@@ -110,6 +154,7 @@ class TopicMap:
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["cameras"] = self.camera_topics
+        out["pose"] = {f.name: getattr(self.pose, f.name) for f in fields(self.pose)}
         return out
 
 

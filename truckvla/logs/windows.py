@@ -36,6 +36,8 @@ class LogWindows:
     rows: list[dict]  # one per accepted window (see window_row for the columns)
     images: dict[str, bytes]  # image id -> JPEG bytes, only the frames some window references
     rejections: list[Rejection]
+    scenario_id: str | None = None  # None when the file was rejected before its scenario was known
+    image_format: str = ""  # "jpeg", "png" or "jpeg+png" (per camera)
 
 
 def window_times(pose_t: np.ndarray, spec: WindowConfig) -> np.ndarray:
@@ -85,7 +87,15 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
     rows, images, rejections = [], {}, []
     decodable: dict[str, bool] = {}
     offsets = np.arange(-(spec.history - 1), spec.future + 1) * POSE_DT
-    for t0 in window_times(log.pose_t, spec):
+    times = window_times(log.pose_t, spec)
+    if not len(times):
+        need = (spec.history - 1 + spec.future) * POSE_DT
+        span = float(log.pose_t[-1] - log.pose_t[0])
+        reason = (f"{file}: too short for a window: the poses span {span:.2f} s and one window needs "
+                  f"{need:.1f} s ({spec.history} history + {spec.future} future poses at {POSE_DT} s); "
+                  "record longer drives or shorten ingest.window.history/future")
+        return LogWindows([], {}, [Rejection(file, reason)], scenario_id)
+    for t0 in times:
         window_id = f"{scenario_id}@{t0:.1f}"
         gap = _max_gap_in(log.pose_t, t0 + offsets[0], t0 + offsets[-1])
         if gap > spec.max_gap_s:
@@ -101,7 +111,8 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
         for image_id in image_ids:
             camera, index = image_id.split("/")[-2:]
             images[image_id] = log.camera_jpeg[camera][int(index)]
-    return LogWindows(rows, images, rejections)
+    image_format = "+".join(sorted(set(log.image_format.values())))
+    return LogWindows(rows, images, rejections, scenario_id, image_format)
 
 
 def _pose_at(log, t0: float) -> np.ndarray:

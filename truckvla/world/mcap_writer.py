@@ -261,7 +261,7 @@ def write_drive_mcap(
     scene_every = max(1, int(round(period / dt_min))) if n > 1 else 1
     truck = getattr(rig, "truck", None) or TruckGeometry()
     cam_topics = topic_map.camera_topics
-    frame_id = topic_map.frame_id
+    frame_id = topic_map.pose.world_frame
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -287,7 +287,7 @@ def write_drive_mcap(
                     frame_id=frame_id,
                     pose=Pose(position=Vector3(x=x, y=y, z=0.0), orientation=_quat(yaw)),
                 )
-                writer.write_message(topic_map.pose, pose, log_time=pns, publish_time=pns, sequence=i)
+                writer.write_message(topic_map.pose.topic, pose, log_time=pns, publish_time=pns, sequence=i)
                 if write_scene and topic_map.scene and i % scene_every == 0:
                     if road is None:
                         road = road_entity(drive, stamp, frame_id) or SceneEntity(
