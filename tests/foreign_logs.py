@@ -28,6 +28,17 @@ from mcap_ros2.writer import Writer as Ros2Writer
 CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")
 START_NS = 1_717_000_000_123_000_000
 ROS2_CAMERAS = {c: f"/sensors/{c}/image_raw/compressed" for c in CAMERAS}
+# ingest.topics for ROS 2 logs with the pose on TF (write_ros2(pose="tf"), write_ros2_copy)
+ROS2_TF_TOPICS = {
+    "cameras": ROS2_CAMERAS,
+    "pose": {
+        "topic": "/tf",
+        "kind": "transform",
+        "world_frame": "map",
+        "vehicle_frame": "base_link",
+        "static_topic": "/tf_static",
+    },
+}
 
 _SEP = "\n" + "=" * 80 + "\n"
 _HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
@@ -327,4 +338,31 @@ def write_foxglove(
             writer.add_metadata("scenario", metadata)
         for lt, topic, msg in msgs:
             writer.write_message(topic, msg, log_time=lt, publish_time=lt)
+        writer.finish()
+
+
+def write_ros2_copy(log, path, map_to_odom=(3.0, -2.0, 0.3), chunk_size: int = 1 << 20) -> None:
+    """The drive of a `RawLog` (any reader's output) as a ROS 2 MCAP with the topics of `ROS2_TF_TOPICS`:
+    the same camera bytes and stamps, the pose as /tf odom->base_link under a static map->odom on
+    /tf_static, and the scenario metadata record."""
+    msgs = []
+    for cam in CAMERAS:
+        for t, data in zip(log.camera_t[cam], log.camera_jpeg[cam], strict=True):
+            ns = log.t0_ns + int(round(t * 1e9))
+            msg = {"header": {"stamp": _ros_stamp(ns), "frame_id": cam}, "format": "jpeg", "data": data}
+            msgs.append((ns, ROS2_CAMERAS[cam], "sensor_msgs/msg/CompressedImage", msg))
+    back = inverse(map_to_odom)
+    for t, p in zip(log.pose_t, log.pose, strict=True):
+        ns = log.t0_ns + int(round(t * 1e9))
+        tf = _tf(ns, "odom", "base_link", *compose(back, tuple(p)))
+        msgs.append((ns, "/tf", "tf2_msgs/msg/TFMessage", {"transforms": [tf]}))
+    msgs.sort(key=lambda m: m[0])
+    with open(path, "wb") as f:
+        writer = Ros2Writer(f, chunk_size=chunk_size)
+        schemas = {name: writer.register_msgdef(name, text) for name, text in MSGDEFS.items()}
+        writer.add_metadata("scenario", dict(log.metadata))
+        static = {"transforms": [_tf(log.t0_ns, "map", "odom", *map_to_odom)]}
+        writer.write_message("/tf_static", schemas["tf2_msgs/msg/TFMessage"], static, log_time=log.t0_ns)
+        for lt, topic, datatype, msg in msgs:
+            writer.write_message(topic, schemas[datatype], msg, log_time=lt, publish_time=lt)
         writer.finish()

@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from foreign_logs import CAMERAS, ROS2_CAMERAS, START_NS, Drive, write_foxglove, write_ros2
+from foreign_logs import CAMERAS, ROS2_CAMERAS, ROS2_TF_TOPICS, START_NS, Drive, write_foxglove, write_ros2
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -36,16 +36,6 @@ CORPORA = ("car", "targeted", "general", "test")
 HISTORY = 16
 OFFSETS = np.arange(-(HISTORY - 1), 64 + 1) * 0.1
 FRAME_OFFSETS = (-0.3, -0.2, -0.1, 0.0)
-ROS2_TF = {
-    "cameras": ROS2_CAMERAS,
-    "pose": {
-        "topic": "/tf",
-        "kind": "transform",
-        "world_frame": "map",
-        "vehicle_frame": "base_link",
-        "static_topic": "/tf_static",
-    },
-}
 WINDOWS_12S = 5  # a 12 s log: t0 = 1.5, 2.5, ..., 5.5 (history 1.5 s before, future 6.4 s after)
 
 
@@ -192,7 +182,7 @@ def run_a(tmp_path_factory):
                 ("k_wrong_corpus.mcap", "", "accident", "truck", "targeted"),
             ]
         )
-    run = run_ingest(root, ROS2_TF, scenario_table=str(logs / "car/scenarios.csv"))
+    run = run_ingest(root, ROS2_TF_TOPICS, scenario_table=str(logs / "car/scenarios.csv"))
     return run, drives, lost
 
 
