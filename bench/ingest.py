@@ -24,9 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from stages.ingest import ingest_file
-from truckvla.config import TopicsConfig, load_params
+from truckvla.config import PoseSpec, TopicsConfig, load_params
 from truckvla.logs.mcap_reader import read_log
-from truckvla.logs.topics import PoseSpec
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs

@@ -25,11 +25,21 @@ from stages.common import StageError, params, run, workers, write_json
 from truckvla.config import IngestConfig
 from truckvla.logs.mcap_reader import LogError, read_log
 from truckvla.logs.scenarios import ScenarioTable
+from truckvla.logs.topics import TopicMap
 from truckvla.logs.windows import LogWindows, Rejection, make_windows
 
 OUT = Path("data/windows")
 IMAGE_SCHEMA = pa.schema([("image_id", pa.string()), ("jpeg", pa.binary())])
 RETRAIN_CORPORA = ("car", "targeted", "general")  # corpora new logs may join (the test corpus is held out)
+
+
+def topic_map(cfg: IngestConfig) -> TopicMap:
+    """The topic map of `ingest.topics`; StageError naming the key when a camera name is unknown."""
+    try:
+        return TopicMap(cameras=dict(cfg.topics.cameras), pose=cfg.topics.pose, metadata=cfg.topics.metadata,
+                        scene=None)
+    except ValueError as e:
+        raise StageError(f"ingest.topics.{e}") from None
 
 
 def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[str], int]:
@@ -38,7 +48,7 @@ def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[st
     size = Path(path).stat().st_size if Path(path).is_file() else 0
     scenarios = scenario_table(cfg)
     try:
-        log = read_log(path, cfg.topics.topic_map(), read_scene=False, scenarios=scenarios)
+        log = read_log(path, topic_map(cfg), read_scene=False, scenarios=scenarios)
     except LogError as e:
         return LogWindows([], {}, [Rejection(path, str(e))]), [], size
     warnings = [f"{path}: {w}" for w in log.warnings]
@@ -85,7 +95,7 @@ def duplicate(found: LogWindows, path: str, first_file: dict[str, str]) -> LogWi
 def main() -> None:
     study = params()
     cfg = study.ingest
-    scenario_table(cfg)  # a bad table stops the stage before any file is read
+    topic_map(cfg), scenario_table(cfg)  # a bad topic map or table stops the stage before any file is read
     jobs, missing = [], []
     for corpus, directory in cfg.sources.items():
         if not Path(directory).is_dir():

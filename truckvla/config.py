@@ -18,8 +18,6 @@ from typing import Any, Literal
 
 import yaml
 
-from truckvla.logs.topics import PoseSpec, TopicMap
-
 PROFILES = ("smoke", "default", "paper")
 
 
@@ -78,16 +76,48 @@ class SynthConfig:
 
 
 @dataclass(frozen=True)
+class PoseSpec:
+    """Where and how a log carries the ego vehicle-control-point pose (params `ingest.topics.pose`).
+
+    topic: the pose topic (~10 Hz or faster); kind: what its messages are (the schemas of each kind:
+        truckvla.logs.topics.POSE_KINDS).
+    world_frame: the fixed frame the poses are expressed in ("world", "map", "odom").
+    vehicle_frame: the vehicle's frame: the child frame of odometry and of the transform chain
+        (other transforms on the topic, e.g. sensor mounts, are ignored); a pose-kind message must
+        not be expressed in it.
+    time_source: the clock every topic of the log is read by: "header" (each message's own stamp;
+        log_time where it is unset) or "log_time" (the recorder's receive time).
+    static_topic: transform kind: the topic of static transforms (ROS 2: "/tf_static"), or None.
+    """
+
+    topic: str = "/ego/pose"
+    kind: Literal["pose", "odometry", "transform"] = "pose"
+    world_frame: str = "world"
+    vehicle_frame: str = "base_link"
+    time_source: Literal["header", "log_time"] = "header"
+    static_topic: str | None = None
+
+    def __post_init__(self) -> None:
+        for key in ("kind", "time_source"):
+            allowed = typing.get_args(typing.get_type_hints(PoseSpec)[key])
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{key}: expected one of {list(allowed)}, got {getattr(self, key)!r}")
+        for key in ("topic", "world_frame", "vehicle_frame"):
+            if not isinstance(getattr(self, key), str) or not getattr(self, key):
+                raise ValueError(f"{key}: must be a non-empty string, got {getattr(self, key)!r}")
+        if self.world_frame == self.vehicle_frame:
+            raise ValueError(f"vehicle_frame: must differ from world_frame (both {self.world_frame!r})")
+        if self.static_topic is not None and self.kind != "transform":
+            raise ValueError(
+                f"static_topic: only transform poses have static transforms (kind is {self.kind!r})"
+            )
+
+
+@dataclass(frozen=True)
 class TopicsConfig:
     cameras: dict[str, str]  # camera name (cross_left, front_wide, cross_right, front_tele) -> image topic
     pose: PoseSpec  # ego pose: topic, kind, world_frame, vehicle_frame, time_source, static_topic
     metadata: str  # name of the MCAP metadata record holding the scenario description
-
-    def __post_init__(self):
-        self.topic_map()  # the camera names are checked where they are defined
-
-    def topic_map(self) -> TopicMap:
-        return TopicMap(cameras=dict(self.cameras), pose=self.pose, metadata=self.metadata, scene=None)
 
 
 @dataclass(frozen=True)

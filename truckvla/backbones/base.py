@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from truckvla.actions import estimate_v0
-from truckvla.world.types import CAMERAS
+from truckvla.logs.topics import CAMERAS
 
 N_CAMERAS = len(CAMERAS)
 N_FRAMES = 4  # frames per camera per window

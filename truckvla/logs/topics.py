@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
-from typing import Literal
+
+from truckvla.config import PoseSpec
 
 CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")  # the rig every log must carry
 # The values of the scenario record's family and vehicle that the study knows (others are warned about).
@@ -24,7 +25,7 @@ POSE_KINDS = {
     "pose": ("foxglove.PoseInFrame", "foxglove.PosesInFrame", "geometry_msgs/msg/PoseStamped"),
     "odometry": ("foxglove.Odometry", "nav_msgs/msg/Odometry"),
     "transform": ("foxglove.FrameTransform", "foxglove.FrameTransforms", "tf2_msgs/msg/TFMessage"),
-}
+}  # the keys are PoseSpec.kind's values (truckvla.config)
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 # Keys of the scenario metadata record: written for every synthetic log; the reader requires
 # REQUIRED_METADATA_KEYS (world_seed and duration_s only exist for synthetic drives).
@@ -38,43 +39,6 @@ def default_camera_topic(camera: str) -> str:
 
 def _default_cameras() -> tuple[tuple[str, str], ...]:
     return tuple((c, default_camera_topic(c)) for c in CAMERAS)
-
-
-@dataclass(frozen=True)
-class PoseSpec:
-    """Where and how a log carries the ego vehicle-control-point pose (params `ingest.topics.pose`).
-
-    topic: the pose topic (~10 Hz or faster); kind: one of `POSE_KINDS`.
-    world_frame: the fixed frame the poses are expressed in ("world", "map", "odom").
-    vehicle_frame: the vehicle's frame: the child frame of odometry and of the transform chain
-        (other transforms on the topic, e.g. sensor mounts, are ignored); a pose-kind message must
-        not be expressed in it.
-    time_source: the clock every topic of the log is read by: "header" (each message's own stamp;
-        log_time where it is unset) or "log_time" (the recorder's receive time).
-    static_topic: transform kind: the topic of static transforms (ROS 2: "/tf_static"), or None.
-    """
-
-    topic: str = "/ego/pose"
-    kind: Literal["pose", "odometry", "transform"] = "pose"
-    world_frame: str = "world"
-    vehicle_frame: str = "base_link"
-    time_source: Literal["header", "log_time"] = "header"
-    static_topic: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.kind not in POSE_KINDS:
-            raise ValueError(f"kind: expected one of {list(POSE_KINDS)}, got {self.kind!r}")
-        if self.time_source not in ("header", "log_time"):
-            raise ValueError(f"time_source: expected 'header' or 'log_time', got {self.time_source!r}")
-        for key in ("topic", "world_frame", "vehicle_frame"):
-            if not isinstance(getattr(self, key), str) or not getattr(self, key):
-                raise ValueError(f"{key}: must be a non-empty string, got {getattr(self, key)!r}")
-        if self.world_frame == self.vehicle_frame:
-            raise ValueError(f"vehicle_frame: must differ from world_frame (both {self.world_frame!r})")
-        if self.static_topic is not None and self.kind != "transform":
-            raise ValueError(
-                f"static_topic: only transform poses have static transforms (kind is {self.kind!r})"
-            )
 
 
 @dataclass(frozen=True)
