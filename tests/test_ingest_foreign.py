@@ -13,6 +13,7 @@ import io
 import json
 import subprocess
 import sys
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from stages.common import StageError
 from truckvla.config import ParamsError, params_from_dict
 from truckvla.logs.mcap_reader import read_log
 from truckvla.logs.scenarios import ScenarioTable
-from truckvla.logs.topics import PoseSpec, TopicMap
+from truckvla.logs.topics import POSE_KINDS, PoseSpec, TopicMap
 
 REPO = Path(__file__).resolve().parents[1]
 CORPORA = ("car", "targeted", "general", "test")
@@ -309,6 +310,7 @@ def test_reading_a_real_log_does_not_import_the_world(run_a):
     run, _, _ = run_a
     code = (
         "import sys; import stages.ingest as s; from stages.common import params; "
+        "import truckvla.logs.mcap_reader, truckvla.logs.windows, truckvla.logs.scenarios; "
         "found, _, _ = s.ingest_file(('logs/targeted/a_tf.mcap', 'targeted', params().ingest)); "
         "assert len(found.rows) == 5, found.rejections; "
         "print(sorted(m for m in sys.modules if m.startswith('truckvla.world')))"
@@ -411,6 +413,10 @@ def test_the_pose_spec_is_validated_naming_the_key(key, value, message):
     raw["ingest"]["topics"]["pose"][key] = value
     with pytest.raises(ParamsError, match=message.replace("[", r"\[").replace("]", r"\]")):
         params_from_dict(raw)
+
+
+def test_every_pose_kind_has_its_schemas():
+    assert set(POSE_KINDS) == set(typing.get_args(typing.get_type_hints(PoseSpec)["kind"]))
 
 
 def test_a_bad_scenario_table_stops_the_stage_naming_the_row(tmp_path):
