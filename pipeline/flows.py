@@ -131,7 +131,9 @@ def record_study(root: str, params: Params, results: dict, seconds: float) -> st
     with tracker.start_run("study-flow", tags={"stage": "study-flow", **git_commit(root)},
                            params={"orchestration": dataclasses.asdict(params.orchestration)}) as run:
         run.log_metrics({f"stage_s/{s}": r["seconds"] for s, r in results.items()}, 0)
-        run.log_metrics({"study_s": seconds, **{f"candidate/{v}": s for v, s in candidate.scores.items()}}, 0)
+        run.log_metrics({"study_s": seconds,
+                         **{f"candidate/{v}/val_ade_6.4s": s for v, s in candidate.val_scores.items()},
+                         **{f"candidate/{v}/test_ade_6.4s": s for v, s in candidate.test_scores.items()}}, 0)
         eval_file = Path(root) / "data/eval/metrics.json"
         if eval_file.is_file():
             methods = json.loads(eval_file.read_text())["methods"]

@@ -8,12 +8,12 @@ comparison. One MLflow run (model `base`).
 
 from __future__ import annotations
 
+from stages.catalog import BASE, SFT_TARGETED
 from stages.common import StageError, params, run
 from stages.runs import load_inputs, new_expert, split_windows, train_model
 from stages.tracking import Tracker
 
-NAME = "base"
-TRUCK_VAL = "targeted"
+TRUCK_VAL = SFT_TARGETED.corpus  # Base is also validated on the truck windows SFT is selected on
 
 
 def main() -> None:
@@ -30,8 +30,8 @@ def main() -> None:
     extra = {"truck_val": split_windows(inputs, TRUCK_VAL, "val")} if cfg.corpus != TRUCK_VAL else {}
     expert = new_expert(p.expert, inputs.cache.dim, cfg.train.seed)
     train_model(
-        NAME,
-        stage="base",
+        BASE.name,
+        stage=BASE.stage,
         params=p,
         train_cfg=cfg.train,
         expert=expert,

@@ -16,6 +16,7 @@ one process with 2 threads, see bench/embed.py), so the cache bits do not depend
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import hashlib
 import multiprocessing
 import time
@@ -25,11 +26,11 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
 from stages.common import StageError, params, run, workers, write_json
+from stages.windows import WINDOWS, image_store, read_image_store, read_windows
 from truckvla.backbones import (
     N_IMAGES,
     FrozenBackbone,
@@ -41,22 +42,7 @@ from truckvla.backbones import (
 from truckvla.cache import REPORT_FILE, CacheWriter, set_active
 from truckvla.config import EmbedConfig
 
-WINDOWS = Path("data/windows")
 OUT = Path("data/cache")
-COLUMNS = ["window_id", "corpus", "history", "image_ids"]
-
-
-def image_store(windows_dir: Path, corpus: str) -> Path:
-    return Path(windows_dir) / "images" / f"{corpus}.parquet"
-
-
-def read_image_store(path: Path) -> dict[str, bytes]:
-    """image_id -> JPEG bytes of one corpus; raises StageError naming the file when it is unreadable."""
-    try:
-        t = pq.read_table(path, columns=["image_id", "jpeg"])
-    except Exception as e:  # a truncated or foreign file: every window of the corpus is skipped
-        raise StageError(f"{path}: unreadable image store ({type(e).__name__}: {e})") from None
-    return dict(zip(t.column("image_id").to_pylist(), t.column("jpeg").to_pylist(), strict=True))
 
 
 def content_hash(history: np.ndarray, image_ids: Sequence[str], images: Sequence[bytes]) -> str:
@@ -65,42 +51,6 @@ def content_hash(history: np.ndarray, image_ids: Sequence[str], images: Sequence
     for image_id, data in zip(image_ids, images, strict=True):
         h.update(image_id.encode() + b"\0" + hashlib.sha256(data).digest())
     return h.hexdigest()[:32]
-
-
-class WindowSource:
-    """data/windows as model input: ``load(window_ids)`` -> (uint8 images [B, 16, H, W, 3], history
-    [B, 16, 3]).
-
-    The loader of truckvla.cache.OnlineContext for online backbones. Image stores are read on first use.
-    """
-
-    def __init__(self, windows_dir: str | Path = WINDOWS, input_size: tuple[int, int] = (96, 128)):
-        self.windows_dir = Path(windows_dir)
-        table = read_windows(self.windows_dir)
-        self.rows = {r["window_id"]: r for r in table.to_pylist()}
-        self.input_size = input_size
-        self._stores: dict[str, dict[str, bytes]] = {}
-
-    def load(self, window_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-        images, history = [], []
-        for w in window_ids:
-            if w not in self.rows:
-                raise KeyError(f"window {w!r} is not in {self.windows_dir / 'windows.parquet'}")
-            row = self.rows[w]
-            corpus = row["corpus"]
-            if corpus not in self._stores:
-                self._stores[corpus] = read_image_store(image_store(self.windows_dir, corpus))
-            store = self._stores[corpus]
-            images.append(np.stack([decode_image(store[i], self.input_size) for i in row["image_ids"]]))
-            history.append(np.asarray(row["history"], np.float32).reshape(-1, 3))
-        return np.stack(images), np.stack(history)
-
-
-def read_windows(windows_dir: Path):
-    path = Path(windows_dir) / "windows.parquet"
-    if not path.is_file():
-        raise StageError(f"{path} not found: run the ingest stage first (dvc repro ingest)")
-    return pq.read_table(path, columns=COLUMNS)
 
 
 # --- the per-process encoder ----------------------------------------------------------------------
@@ -179,7 +129,7 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
                          f"{built.backbone_id}")
     described = backbone.describe()
     if backbone.online:  # nothing to cache: training/eval run it through truckvla.cache.OnlineContext
-        set_active(root, described)
+        set_active(root, described, build=dataclasses.asdict(cfg))
         print(f"embed: {backbone.backbone_id} is an online backbone; no cache written")
         return {"backbone_id": backbone.backbone_id, "online": True}
     directory = Path(root) / backbone.backbone_id

@@ -1,10 +1,12 @@
 """DVC stage `eval`: every model on the test corpus with the paper's protocol (truckvla.evaluation).
 
-Methods: CTRV, Base, Targeted / General / General->Targeted SFT, both final-action residuals and
-both FVS variants. Each test scenario contributes `eval.windows_per_scenario` windows (scenarios with
-fewer are left out and listed in metrics.json under protocol.short_scenarios); every seed of
-`eval.seeds` draws one noise tensor shared by all methods; K_cand = 1 is candidate 0 of the
-`eval.candidates` best-of set.
+Methods: every model of stages/catalog.py (CTRV, Base, the SFT experts, both final-action residuals
+and both FVS variants), each built from its own checkpoint and sampled with the inference settings
+saved in its config.json (sampler steps, FVS alpha); where params.yaml differs from a model's
+setting the difference is printed and listed under protocol.params_differ, never applied. Each test
+scenario contributes `eval.windows_per_scenario` windows (scenarios with fewer are left out and
+listed in metrics.json under protocol.short_scenarios); every seed of `eval.seeds` draws one noise
+tensor shared by all methods; K_cand = 1 is candidate 0 of the `eval.candidates` best-of set.
 
 Writes data/eval/:
   metrics.json          {"protocol": {...}, "methods": {method: {"k1": {metric: {"mean", "std"}},
@@ -30,8 +32,9 @@ import torch
 from safetensors.torch import save_file
 from tqdm import tqdm
 
+from stages.catalog import CATALOG, CTRV, STEERED_BASE, of_kind
 from stages.common import StageError, params, run, workers, write_json
-from stages.runs import MODELS, init_from, load_inputs, peak_rss_mb, split_windows
+from stages.runs import load_inputs, load_trained_expert, peak_rss_mb, split_windows
 from stages.tracking import Tracker, git_commit
 from truckvla.config import Params
 from truckvla.evaluation import (
@@ -50,40 +53,59 @@ from truckvla.steering import load_steering
 from truckvla.training import torch_threads
 
 OUT = Path("data/eval")
-SFT_HINT = "the sft stage (dvc repro sft)"
-EXPERTS = {
-    "base": "the base stage (dvc repro base)",
-    "sft-targeted": SFT_HINT,
-    "sft-general": SFT_HINT,
-    "sft-general-targeted": SFT_HINT,
-}  # model -> the stage that trains it
-STEERING = ("far-mlp", "far-transformer", "fvs-mlp", "fvs-transformer")
-METHODS = ("ctrv", *EXPERTS, *STEERING)
+METHODS = tuple(m.name for m in CATALOG)  # report order
+EXPERTS = of_kind("expert")
+STEERING = of_kind("far", "fvs")
 
 
-def load_methods(p: Params, context_dim: int) -> list[ExpertMethods]:
-    """Every learned method, grouped by the frozen expert whose rollout it uses; StageError naming the
-    stage that makes a missing or unfit model."""
-    experts = {
-        name: init_from(MODELS / name, p.expert, context_dim, hint)[0] for name, hint in EXPERTS.items()
-    }
+def load_methods(context_dim: int) -> tuple[list[ExpertMethods], dict[str, dict]]:
+    """Every learned method grouped by the frozen expert whose rollout it uses, each built from its own
+    checkpoint with the inference settings saved in its config.json; and those settings per model.
+    StageError naming the stage that makes a missing, unfit or inconsistent model."""
+    experts, settings = {}, {}
+    for m in EXPERTS:
+        experts[m.name], settings[m.name] = load_trained_expert(m.directory, context_dim, m.hint)
     steering = {}
-    for name in STEERING:
+    for m in STEERING:
         try:
-            steering[name] = load_steering(MODELS / name, stage_hint="the fvs stage (dvc repro fvs)")[0]
+            steering[m.name], config = load_steering(m.directory, stage_hint=m.hint)
         except CheckpointError as e:
             raise StageError(str(e)) from None
-    groups = [ExpertMethods(experts[n], plain=n) for n in ("base", "sft-general", "sft-general-targeted")]
+        if "inference" not in config:
+            raise StageError(f"{m.directory}/config.json has no 'inference' settings (written before they "
+                             f"were saved with each model): re-run {m.hint}")
+        settings[m.name] = config["inference"]
+        base = settings[m.init]["sample_steps"]
+        if settings[m.name]["sample_steps"] != base:
+            raise StageError(f"{m.directory} was trained on {settings[m.name]['sample_steps']} sampler "
+                             f"steps of {m.init}, whose checkpoint samples {base}: re-run {m.hint}")
+    groups = [ExpertMethods(experts[m.name], plain=m.name) for m in EXPERTS if m != STEERED_BASE]
     groups.append(
         ExpertMethods(
-            experts["sft-targeted"],
-            plain="sft-targeted",
-            residuals={n: steering[n] for n in STEERING if n.startswith("far-")},
-            steered={n: steering[n] for n in STEERING if n.startswith("fvs-")},
-            alpha=p.fvs.alpha,
+            experts[STEERED_BASE.name],
+            plain=STEERED_BASE.name,
+            residuals={m.name: steering[m.name] for m in STEERING if m.kind == "far"},
+            steered={m.name: steering[m.name] for m in STEERING if m.kind == "fvs"},
+            alphas={m.name: settings[m.name]["alpha"] for m in STEERING if m.kind == "fvs"},
         )
     )
-    return groups
+    return groups, settings
+
+
+def params_differences(p: Params, settings: dict[str, dict]) -> list[dict]:
+    """Where today's params.yaml differs from the setting a model was trained with (and is evaluated
+    with): reported in metrics.json and on the console, never applied."""
+    today = {"sample_steps": ("expert.sample_steps", p.expert.sample_steps),
+             "alpha": ("fvs.alpha", p.fvs.alpha)}
+    out = []
+    for name, own in settings.items():
+        for key, value in own.items():
+            param, current = today[key]
+            if current != value:
+                out.append({"model": name, "setting": key, "checkpoint": value, "params": current,
+                            "note": f"{name} is evaluated with its own {key} {value:g} (params {param} is "
+                                    f"{current:g}; re-run its stage to train with that)"})
+    return out
 
 
 def main() -> None:
@@ -113,7 +135,7 @@ def _init_worker() -> None:
     p = params()
     inputs = load_inputs()
     _WORKER.update(
-        p=p, inputs=inputs, groups=load_methods(p, inputs.cache.dim), test=test_windows(p, inputs)[0]
+        p=p, inputs=inputs, groups=load_methods(inputs.cache.dim)[0], test=test_windows(p, inputs)[0]
     )
 
 
@@ -152,7 +174,10 @@ def _main(p: Params) -> None:
     cfg = p.eval
     start = time.perf_counter()
     inputs = load_inputs()
-    groups = load_methods(p, inputs.cache.dim)  # fail here, naming the stage, before any worker starts
+    groups, settings = load_methods(inputs.cache.dim)  # fail here, naming the stage, before any worker starts
+    differences = params_differences(p, settings)
+    for d in differences:
+        print(f"note: {d['note']}")
     test, short = test_windows(p, inputs)
     for scenario, count in short.items():
         print(
@@ -170,7 +195,7 @@ def _main(p: Params) -> None:
     ctrv = ctrv_trajectories(test, cfg.candidates)
     learned = rollouts(p, len(groups))
     for seed in cfg.seeds:
-        trajectories = {"ctrv": ctrv, **learned[seed]}
+        trajectories = {CTRV.name: ctrv, **learned[seed]}
         for method in METHODS:
             per_window = window_table(trajectories[method], test)
             per_seed[method].append(seed_means(per_window, test))
@@ -186,7 +211,7 @@ def _main(p: Params) -> None:
             "k1": {k: stats[k] for k in WINDOW_METRIC_KEYS},
             f"k{cfg.candidates}": {k: stats[k] for k in ORACLE_METRIC_KEYS},
         }
-        if method == "ctrv":
+        if method == CTRV.name:
             methods[method]["deterministic"] = True  # no sampling: K_cand > 1 repeats one prediction
     wall = time.perf_counter() - start
     payload = {
@@ -197,7 +222,8 @@ def _main(p: Params) -> None:
             "seeds": list(cfg.seeds),
             "candidates": cfg.candidates,
             "short_scenarios": short,
-            "alpha": p.fvs.alpha,
+            "inference": settings,  # each model's own, from its config.json
+            "params_differ": differences,
         },
         "methods": methods,
         "wall_s": round(wall, 1),

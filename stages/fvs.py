@@ -3,16 +3,17 @@
 Trains four small residual networks on the targeted corpus's train split, every one with the same
 data order, noise, optimizer and update budget (`fvs.train`), the expert frozen throughout:
 
-  fvs-mlp, fvs-transformer    Flow Velocity Steering: a velocity correction at every Euler step
-  far-mlp, far-transformer    the final-action residual: one bounded correction of the finished action
+  FVS (MLP, Transformer)      Flow Velocity Steering: a velocity correction at every Euler step
+  FAR (MLP, Transformer)      the final-action residual: one bounded correction of the finished action
 
-Within an architecture both have the same trainable-parameter count (within 2 %, printed). Each is
-selected on the targeted val split by seeded-noise ADE@6.4s, the same noise the frozen SFT expert is
-validated with here, and written to data/models/<name>/ (model.safetensors + config.json, see
-truckvla.steering, and metrics.json with the SFT baseline, the loss curve and the timings). One
-MLflow run per model (stages.tracking).
+(the steered models of stages/catalog.py). Within an architecture both have the same
+trainable-parameter count (within 2 %, printed). Each is selected on the targeted val split by
+seeded-noise ADE@6.4s, the same noise the frozen SFT expert is validated with here, and written to
+data/models/<name>/ (model.safetensors + config.json, see truckvla.steering, with the inference
+settings it was trained with (alpha, sampler steps), and metrics.json with the SFT baseline, the
+loss curve and the timings). One MLflow run per model.
 
-Inputs: data/models/sft-targeted/ (stage sft), plus the windows, splits and context cache every
+Inputs: the frozen expert's directory (stage sft), plus the windows, splits and context cache every
 training stage reads (stages.runs.load_inputs).
 """
 
@@ -24,8 +25,9 @@ from dataclasses import asdict
 
 import torch
 
+from stages.catalog import STEERED_BASE, made_by, model
 from stages.common import StageError, params, run, write_json
-from stages.runs import METRICS_FILE, MODELS, init_from, load_inputs, peak_rss_mb, split_windows
+from stages.runs import METRICS_FILE, init_from, load_inputs, peak_rss_mb, split_windows
 from stages.tracking import Tracker, git_commit
 from truckvla.config import FVSConfig, Params
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
@@ -33,10 +35,11 @@ from truckvla.steer_training import eta_reference, freeze, preload, train_steeri
 from truckvla.steering import ARCHS, SteeringSpec, build_steering, n_trainable, steering_specs
 from truckvla.training import VAL_METRIC, NonFiniteLossError, torch_threads
 
-SFT = MODELS / "sft-targeted"
-SFT_HINT = "the sft stage (dvc repro sft)"
-CORPUS = "targeted"
-NAMES = ("fvs-mlp", "fvs-transformer", "far-mlp", "far-transformer")
+STAGE = "fvs"
+SFT = STEERED_BASE.directory
+SFT_HINT = STEERED_BASE.hint
+CORPUS = STEERED_BASE.corpus
+MODELS = made_by(STAGE)  # the catalog's FVS and final-action residual models, trained in this order
 
 
 def specs(p: Params) -> dict[str, SteeringSpec]:
@@ -46,8 +49,17 @@ def specs(p: Params) -> dict[str, SteeringSpec]:
         size = asdict(cfg.mlp) if arch == "mlp" else asdict(cfg.transformer)
         fvs, far = steering_specs(arch, hidden_dim=p.expert.d_model, n_steps=p.expert.sample_steps,
                                   n_fourier=cfg.n_fourier, bound=cfg.far_bound, **size)
-        out[f"fvs-{arch}"], out[f"far-{arch}"] = fvs, far
-    return {name: out[name] for name in NAMES}
+        out[("fvs", arch)], out[("far", arch)] = fvs, far
+    return {m.name: out[(m.kind, m.arch)] for m in MODELS}
+
+
+def inference_settings(p: Params, spec: SteeringSpec) -> dict:
+    """What sampling with a steering model needs besides its weights (its config.json; eval uses it):
+    the sampler steps it was trained with and, for FVS, the steering strength alpha."""
+    settings = {"sample_steps": p.expert.sample_steps}
+    if spec.kind == "fvs":
+        settings["alpha"] = p.fvs.alpha
+    return settings
 
 
 def require_sft() -> None:
@@ -109,22 +121,23 @@ def _main(p: Params, cfg: FVSConfig) -> dict[str, dict]:
 def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, tracker, sft_val, reference,
               counts) -> dict:
     cfg = p.fvs
-    out_dir = MODELS / name
+    out_dir = model(name).directory
     shutil.rmtree(out_dir, ignore_errors=True)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.train.seed)
         module = build_steering(spec)
-    run_params = {"model": name, "stage": "fvs", "init": init_id.split(":")[0], "profile": p.profile,
+    run_params = {"model": name, "stage": STAGE, "init": init_id.split(":")[0], "profile": p.profile,
                   "fvs": asdict(cfg), "spec": asdict(spec), "expert": asdict(p.expert),
                   "n_params": counts[name], "n_train_windows": len(train), "n_val_windows": len(val),
                   "eta_reference": reference}
-    tags = {"stage": "fvs", "model": name, "sft.init": init_id, **git_commit(), **inputs.data_tags}
+    tags = {"stage": STAGE, "model": name, "sft.init": init_id, **git_commit(), **inputs.data_tags}
     tracked = tracker.start_run(name, params=run_params, tags=tags)
     start = time.perf_counter()
     try:
         result = train_steering(module, expert, train, val, contexts, cfg, out_dir, reference=reference,
                                 init_val=sft_val, meta={"model": name, "init": init_id,
-                                                        "backbone": inputs.cache_dir.name},
+                                                        "backbone": inputs.cache_dir.name,
+                                                        "inference": inference_settings(p, spec)},
                                 log=tracked, desc=name)
     except NonFiniteLossError as e:
         tracked.set_tags({"error": str(e)[:5000]})

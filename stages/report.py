@@ -7,6 +7,7 @@ Writes data/report/:
   qualitative.png   front camera frame and bird's-eye trajectories of a few test windows
   consistency.json  per-scenario wins (SFT vs Base, FVS vs SFT) and mean reduction per family
   claims.json       the paper-vs-this-run claims
+  provenance.json   the git commit, profile and params hash the report was made at
   report.md         all of it in one page
 Every number comes from data/eval/metrics.json, data/eval/per_scenario.parquet and
 data/sweep/*/metrics.json; none is typed by hand (the paper's are params `report.paper`). The report
@@ -16,12 +17,24 @@ is logged to the MLflow run `study`.
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import json
 import math
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from stages.catalog import (
+    BASE,
+    FAR_MLP,
+    FAR_TRANSFORMER,
+    FVS_MLP,
+    FVS_TRANSFORMER,
+    SFT_GENERAL,
+    SFT_TARGETED,
+    model,
+)
 from stages.common import StageError, params, run, write_json
 from stages.report_figures import write_figures
 from stages.tracking import Tracker, git_commit
@@ -32,17 +45,6 @@ OUT = Path("data/report")
 EVAL = Path("data/eval")
 SWEEP = Path("data/sweep")
 MANIFEST = Path("data/splits/manifest.json")
-LABELS = {
-    "ctrv": "CTRV",
-    "base": "Base",
-    "sft-targeted": "Targeted Truck-SFT",
-    "sft-general": "General Truck-SFT",
-    "sft-general-targeted": "General→Targeted Truck-SFT",
-    "far-mlp": "Final-Action Residual (MLP)",
-    "far-transformer": "Final-Action Residual (Transformer)",
-    "fvs-mlp": "FVS (MLP)",
-    "fvs-transformer": "FVS (Transformer)",
-}
 TABLE1 = [
     ("k1", "ade@1s", "ADE@1s"),
     ("k1", "ade@3s", "ADE@3s"),
@@ -131,7 +133,7 @@ def table(metrics: dict, columns: list[tuple[str, str, str]]) -> tuple[str, list
         for i, stat in enumerate(row):
             text = _cell(stat, det)
             cells.append(f"**{text}**" if stat is not None and stat["mean"] == best[i] else text)
-        md.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+        md.append(f"| {model(method).label} | " + " | ".join(cells) + " |")
         rows.append(
             [
                 method,
@@ -161,18 +163,20 @@ def reduction(new: float, reference: float) -> float:
 
 # (claim, PaperClaims field or None, method, reference method, metric): "method lowers reference's metric"
 PAIR_CLAIMS = [
-    ("Targeted SFT vs Base: ADE@6.4s reduction (%)", "sft_vs_base_ade_pct", "sft-targeted", "base", ADE),
-    ("Targeted SFT vs Base: FDE@6.4s reduction (%)", "sft_vs_base_fde_pct", "sft-targeted", "base", FDE),
-    ("FVS (Transformer) vs Targeted SFT: ADE@6.4s reduction (%)", "fvs_vs_sft_ade_pct", "fvs-transformer",
-     "sft-targeted", ADE),
-    ("FVS (Transformer) vs Targeted SFT: FDE@6.4s reduction (%)", "fvs_vs_sft_fde_pct", "fvs-transformer",
-     "sft-targeted", FDE),
-    ("FVS (MLP) vs Targeted SFT: ADE@6.4s reduction (%)", None, "fvs-mlp", "sft-targeted", ADE),
-    ("FVS vs final-action residual, MLP: ADE@6.4s reduction (%)", "fvs_vs_far_mlp_ade_pct", "fvs-mlp",
-     "far-mlp", ADE),
+    ("Targeted SFT vs Base: ADE@6.4s reduction (%)", "sft_vs_base_ade_pct", SFT_TARGETED, BASE, ADE),
+    ("Targeted SFT vs Base: FDE@6.4s reduction (%)", "sft_vs_base_fde_pct", SFT_TARGETED, BASE, FDE),
+    ("FVS (Transformer) vs Targeted SFT: ADE@6.4s reduction (%)", "fvs_vs_sft_ade_pct", FVS_TRANSFORMER,
+     SFT_TARGETED, ADE),
+    ("FVS (Transformer) vs Targeted SFT: FDE@6.4s reduction (%)", "fvs_vs_sft_fde_pct", FVS_TRANSFORMER,
+     SFT_TARGETED, FDE),
+    ("FVS (MLP) vs Targeted SFT: ADE@6.4s reduction (%)", None, FVS_MLP, SFT_TARGETED, ADE),
+    ("FVS vs final-action residual, MLP: ADE@6.4s reduction (%)", "fvs_vs_far_mlp_ade_pct", FVS_MLP,
+     FAR_MLP, ADE),
     ("FVS vs final-action residual, Transformer: ADE@6.4s reduction (%)", "fvs_vs_far_transformer_ade_pct",
-     "fvs-transformer", "far-transformer", ADE),
+     FVS_TRANSFORMER, FAR_TRANSFORMER, ADE),
 ]
+# (compared model, reference model) of the per-scenario consistency table
+CONSISTENCY_PAIRS = [(SFT_TARGETED, BASE), (FVS_MLP, SFT_TARGETED), (FVS_TRANSFORMER, SFT_TARGETED)]
 
 
 def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: PaperClaims) -> list[dict]:
@@ -190,7 +194,8 @@ def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: Pap
         }
 
     out = [
-        row(claim, getattr(paper, ref_key) if ref_key else "—", reduction(k1[new][metric], k1[ref][metric]))
+        row(claim, getattr(paper, ref_key) if ref_key else "—",
+            reduction(k1[new.name][metric], k1[ref.name][metric]))
         for claim, ref_key, new, ref, metric in PAIR_CLAIMS
     ]
     targeted = {b: m for b, m, *_ in curves.get("targeted", [])}
@@ -213,7 +218,7 @@ def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: Pap
         row(
             "Targeted SFT vs General SFT on a larger general corpus: ADE@6.4s reduction (%)",
             paper.targeted_vs_large_general_pct,
-            reduction(k1["sft-targeted"][ADE], k1["sft-general"][ADE]),
+            reduction(k1[SFT_TARGETED.name][ADE], k1[SFT_GENERAL.name][ADE]),
             note=f"the general corpus is {ratio:.1f}x the targeted one here "
             f"(paper: {paper.general_corpus_ratio:g}x)",
         )
@@ -245,12 +250,8 @@ def scenario_consistency(per_scenario_path: Path) -> dict:
     means: dict[str, dict[str, float]] = {}
     for (method, scenario), values in sums.items():
         means.setdefault(method, {})[scenario] = sum(values) / len(values)
-    pairs = {
-        "sft-targeted vs base": ("sft-targeted", "base"),
-        "fvs-mlp vs sft-targeted": ("fvs-mlp", "sft-targeted"),
-        "fvs-transformer vs sft-targeted": ("fvs-transformer", "sft-targeted"),
-    }
-    return {name: consistency(means[a], means[b], families) for name, (a, b) in pairs.items()}
+    return {f"{a.name} vs {b.name}": consistency(means[a.name], means[b.name], families)
+            for a, b in CONSISTENCY_PAIRS}
 
 
 def consistency_markdown(result: dict) -> str:
@@ -289,12 +290,30 @@ def main() -> None:
     (OUT / "report.md").write_text(
         report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
     )
+    write_json(OUT / "provenance.json", {"profile": p.profile, "params_hash": params_hash(p), **git_commit()})
     with Tracker(p.profile).start_run(
         "study", params={"stage": "report", "profile": p.profile}, tags={"stage": "report", **git_commit()}
     ) as tracked:
         tracked.log_metrics({f"claim/{i}": r["this_run"] for i, r in enumerate(claim_rows)}, 0)
         tracked.log_artifacts(OUT, "report")
     print(f"report: {OUT / 'report.md'}")
+
+
+def inference_markdown(proto: dict) -> str:
+    """Each model's own inference settings (from its config.json, as eval used them) and every place
+    where params.yaml differs from them."""
+    settings = proto["inference"]
+    md = ["| model | sampler steps | FVS alpha |", "|---|---|---|"]
+    for name, own in settings.items():
+        alpha = "—" if own.get("alpha") is None else f"{own['alpha']:g}"
+        md.append(f"| {model(name).label} | {own['sample_steps']} | {alpha} |")
+    notes = [f"- **params differ:** {d['note']}" for d in proto["params_differ"]]
+    return "\n".join(md + ([""] + notes if notes else [])) + "\n"
+
+
+def params_hash(p) -> str:
+    """md5 (12 hex) of the resolved, validated parameters of the active profile."""
+    return hashlib.md5(json.dumps(dataclasses.asdict(p), sort_keys=True).encode()).hexdigest()[:12]
 
 
 def report_markdown(profile, metrics, t1, t2, claim_rows, cons, curves) -> str:
@@ -321,6 +340,9 @@ std over seeds; K_cand = 1 and oracle best-of-{proto["candidates"]}. {short_note
 ## Paper vs this run
 
 {claims_markdown(claim_rows)}
+## Inference settings (each model's own, from its config.json)
+
+{inference_markdown(proto)}
 ## Table I: trajectory error (m)
 
 {t1}

@@ -15,13 +15,11 @@ import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
-COLORS = {"targeted": "tab:blue", "general": "tab:orange"}
-TRAJECTORY_STYLE = {  # method -> (label, color)
-    "logged": ("logged", "black"),
-    "base": ("Base", "tab:red"),
-    "sft-targeted": ("Targeted SFT", "tab:blue"),
-    "fvs": ("FVS", "tab:green"),
-}
+from stages.catalog import BASE, SFT_TARGETED, made_by, of_kind, trajectory_style  # noqa: E402
+
+# A sweep source is drawn in the colour of the full-corpus SFT model trained from Base on it.
+SOURCE_MODEL = {m.corpus: m for m in made_by("sft") if m.init == BASE.name}
+COLORS = {source: m.colour for source, m in SOURCE_MODEL.items()}
 
 
 def data_sweep_figure(path: Path, curves: dict, full: dict, base: tuple[float, float]) -> None:
@@ -45,7 +43,7 @@ def data_sweep_figure(path: Path, curves: dict, full: dict, base: tuple[float, f
             color=COLORS.get(source),
             label=f"full {source} SFT ({n} scenarios)",
         )
-    ax.axhline(base[0], ls="--", color="tab:red", label="Base (car-trained)")
+    ax.axhline(base[0], ls="--", color=BASE.colour, label=f"{BASE.label} (car-trained)")
     ax.set_xscale("log")
     ticks = sorted({b for points in curves.values() for b, *_ in points})  # the full sizes are in the legend
     ax.set_xticks(ticks, [str(t) for t in ticks])
@@ -75,7 +73,7 @@ def front_images(images_parquet: Path, image_ids: list[str]) -> dict[str, np.nda
 def qualitative_figure(path: Path, panels: list[dict]) -> None:
     """One row per window: its front camera frame at t0 and a bird's-eye view (forward up, left left)
     of the history and the logged and predicted futures. panels: [{"title", "image" (RGB or None),
-    "history" [16, 3], "trajectories": {key of TRAJECTORY_STYLE: [64, 3]}}]."""
+    "history" [16, 3], "trajectories": {"logged" or a catalog model name: [64, 3]}}]."""
     fig, axes = plt.subplots(
         len(panels),
         2,
@@ -92,7 +90,7 @@ def qualitative_figure(path: Path, panels: list[dict]) -> None:
         hist = panel["history"]
         bev.plot(-hist[:, 1], hist[:, 0], color="gray", lw=2, label="history")
         for key, traj in panel["trajectories"].items():
-            label, color = TRAJECTORY_STYLE[key]
+            label, color = trajectory_style(key)
             bev.plot(-traj[:, 1], traj[:, 0], color=color, lw=1.8 if key == "logged" else 1.3, label=label)
         lateral = max(
             8.0, 1.2 * max(float(np.abs(t[:, 1]).max()) for t in [hist, *panel["trajectories"].values()])
@@ -124,16 +122,15 @@ def write_figures(
     methods = metrics["methods"]
     ade = {m: methods[m]["k1"]["ade@6.4s"] for m in methods}
     full = {
-        s: (corpus_sizes[s], ade[f"sft-{s}"]["mean"], ade[f"sft-{s}"]["std"]) for s in ("targeted", "general")
+        s: (corpus_sizes[s], ade[m.name]["mean"], ade[m.name]["std"]) for s, m in SOURCE_MODEL.items()
     }
-    data_sweep_figure(out / "data_sweep.png", curves, full, (ade["base"]["mean"], ade["base"]["std"]))
+    data_sweep_figure(out / "data_sweep.png", curves, full, (ade[BASE.name]["mean"], ade[BASE.name]["std"]))
 
     with safe_open(str(eval_dir / "trajectories.safetensors"), "pt") as f:
         window_ids = json.loads(f.metadata()["window_ids"])
-        fvs = min(("fvs-mlp", "fvs-transformer"), key=lambda m: ade[m]["mean"])
-        keys = {"base": "base", "sft-targeted": "sft-targeted", "fvs": fvs}
+        keys = (BASE.name, SFT_TARGETED.name, *(m.name for m in of_kind("fvs")))  # both: no choice on test
         picks = _spread(len(window_ids), n_windows)
-        predicted = {key: f.get_tensor(method)[picks].numpy() for key, method in keys.items()}
+        predicted = {key: f.get_tensor(key)[picks].numpy() for key in keys}
     chosen = [window_ids[i] for i in picks]
     rows = pq.read_table(
         windows_dir / "windows.parquet",
@@ -149,7 +146,7 @@ def write_figures(
         trajectories.update({key: predicted[key][j] for key in keys})
         panels.append(
             {
-                "title": f"{w} (front wide camera at t0; FVS = {fvs})",
+                "title": f"{w} (front wide camera at t0)",
                 "image": images.get(front[w][0]) if front[w] else None,
                 "history": np.asarray(rows[w]["history"]).reshape(-1, 3),
                 "trajectories": trajectories,

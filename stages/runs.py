@@ -22,9 +22,12 @@ from pathlib import Path
 
 import torch
 
+from stages.catalog import MODELS_DIR
 from stages.common import StageError, write_json
 from stages.tracking import Tracker, data_hashes, git_commit
-from truckvla.config import ExpertConfig, Params, TrainConfig
+from stages.windows import WindowSource
+from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, active_cache_dir, read_active
+from truckvla.config import EmbedConfig, ExpertConfig, Params, TrainConfig
 from truckvla.datasets import WindowSet, WindowTable, read_window_table
 from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fingerprint
 from truckvla.training import VAL_METRIC, ContextSource, NonFiniteLossError, train_expert, validate
@@ -32,7 +35,7 @@ from truckvla.training import VAL_METRIC, ContextSource, NonFiniteLossError, tra
 WINDOWS = Path("data/windows/windows.parquet")
 MANIFEST = Path("data/splits/manifest.json")
 CACHE_ROOT = Path("data/cache")
-MODELS = Path("data/models")
+MODELS = MODELS_DIR
 WORK = MODELS / ".work"
 METRICS_FILE = "metrics.json"
 
@@ -47,20 +50,36 @@ class Inputs:
 
 
 def open_cache(root: Path = CACHE_ROOT) -> tuple[ContextSource, Path]:
-    """The active backbone's context cache; StageError naming `dvc repro embed` when absent."""
+    """The active backbone's contexts and its directory under `root`: the embed cache, or, when the
+    active backbone is online (data/cache/active.json "online": true), the backbone itself run per batch
+    through truckvla.cache.OnlineContext on data/windows. StageError naming `dvc repro embed` when
+    there is neither."""
     try:
-        from truckvla.cache import ContextCache, active_cache_dir
-    except ImportError as e:  # pragma: no cover - the embed issue ships it
-        raise StageError(
-            f"the context cache code is missing ({e}); run the embed stage first (dvc repro embed)"
-        ) from None
-    try:
-        directory = Path(active_cache_dir(str(root)))
-        return ContextCache(directory), directory
+        active = read_active(root)
+        if not active.get("online"):
+            directory = Path(active_cache_dir(str(root)))
+            return ContextCache(directory), directory
     except FileNotFoundError as e:
-        raise StageError(
-            f"context cache not found ({e}): run the embed stage first (dvc repro embed)"
-        ) from None
+        raise StageError(f"context cache not found ({e}): run the embed stage first (dvc repro embed)"
+                         ) from None
+    return online_contexts(root, active), root / active["backbone_id"]
+
+
+def online_contexts(root: Path, active: dict) -> OnlineContext:
+    """The online backbone active.json names, rebuilt from the embed config it records."""
+    from truckvla.backbones import build_backbone
+
+    where = root / ACTIVE_FILE
+    try:
+        backbone = build_backbone(EmbedConfig(**active["build"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise StageError(f"{where}: cannot rebuild the online backbone ({e}): re-run the embed stage "
+                         "(dvc repro embed)") from None
+    if backbone.backbone_id != active["backbone_id"]:
+        raise StageError(f"{where} names backbone {active['backbone_id']} but its build config makes "
+                         f"{backbone.backbone_id}: re-run the embed stage (dvc repro embed)")
+    source = WindowSource(WINDOWS.parent, backbone.input_size)
+    return OnlineContext(backbone, source.load, window_ids=source.rows)
 
 
 def load_inputs(cache: tuple[ContextSource, Path] | None = None) -> Inputs:
@@ -72,15 +91,12 @@ def load_inputs(cache: tuple[ContextSource, Path] | None = None) -> Inputs:
     source, cache_dir = cache if cache is not None else open_cache()
     manifest = json.loads(MANIFEST.read_text())
     table = read_window_table(WINDOWS)
-    # The cache index names every window with the hash of its inputs, so it and backbone.json pin the cache.
-    tags = data_hashes(
-        {
-            "windows": WINDOWS,
-            "splits": MANIFEST,
-            "cache_index": cache_dir / "index.parquet",
-            "backbone": cache_dir / "backbone.json",
-        }
-    )
+    # The cache index names every window with the hash of its inputs, so it and backbone.json pin the
+    # cache; an online backbone is pinned by active.json (its id and build config) and the windows.
+    pins = ({"cache_index": cache_dir / "index.parquet", "backbone": cache_dir / "backbone.json"}
+            if isinstance(source, ContextCache) or cache is not None
+            else {"backbone": cache_dir.parent / ACTIVE_FILE})
+    tags = data_hashes({"windows": WINDOWS, "splits": MANIFEST, **pins})
     return Inputs(manifest, table, source, cache_dir, tags)
 
 
@@ -120,6 +136,31 @@ def init_from(
     except CheckpointError as e:
         raise StageError(str(e)) from None
     return expert, f"{model_dir.name}:{state_fingerprint(expert.state_dict())}"
+
+
+def load_trained_expert(directory: Path, context_dim: int, stage_hint: str) -> tuple[ActionExpert, dict]:
+    """A saved expert rebuilt from its own config.json (not today's params) and its inference settings;
+    StageError naming the stage to run when it is missing, unfit for the context cache or too old."""
+    try:
+        expert, config = load_expert(directory, stage_hint=stage_hint)
+    except CheckpointError as e:
+        raise StageError(str(e)) from None
+    if expert.context_dim != context_dim:
+        raise StageError(f"{directory}: trained on contexts of width {expert.context_dim}, the active "
+                         f"context cache has {context_dim}: re-run {stage_hint}")
+    settings = config.get("inference")
+    if settings is None:
+        raise StageError(f"{directory}/config.json has no 'inference' settings (written before they were "
+                         f"saved with each model): re-run {stage_hint}")
+    if settings["sample_steps"] != expert.cfg.sample_steps:
+        raise StageError(f"{directory}/config.json: inference.sample_steps {settings['sample_steps']} is not "
+                         f"the expert's own {expert.cfg.sample_steps}: re-run {stage_hint}")
+    return expert, settings
+
+
+def inference_settings(expert: ActionExpert) -> dict:
+    """What sampling a trained expert needs besides its weights (saved in its config.json; eval uses it)."""
+    return {"sample_steps": expert.cfg.sample_steps}
 
 
 def peak_rss_mb() -> float:
@@ -183,7 +224,7 @@ def train_model(
             work_dir=work_dir,
             init=init,
             fingerprint_extra=inputs.data_tags,
-            meta={"model": name, "backbone": inputs.cache_dir.name},
+            meta={"model": name, "backbone": inputs.cache_dir.name, "inference": inference_settings(expert)},
             log=run,
             progress=progress,
             desc=name,

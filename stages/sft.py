@@ -1,8 +1,7 @@
 """DVC stage `sft`: Stage I truck SFT of the action expert, backbone frozen (only the expert trains).
 
-  sft-targeted          Base -> targeted corpus (long-tail: accident + construction)
-  sft-general           Base -> general truck driving corpus
-  sft-general-targeted  sft-general -> targeted corpus
+trains the SFT models of stages/catalog.py (Targeted, General and General->Targeted Truck-SFT: each
+model's training corpus and initialization are written there), in catalog order.
 
 Every run has the same update budget (`sft.train`, which the data-efficiency sweep reuses
 unchanged), selects its checkpoint on its training corpus's validation split, and reports the
@@ -13,19 +12,14 @@ writes data/models/<name>/ (truckvla.expert checkpoint + metrics.json).
 
 from __future__ import annotations
 
+from stages.catalog import SFT_TARGETED, made_by, model
 from stages.common import params, run
-from stages.runs import MODELS, init_from, load_inputs, split_windows, train_model
+from stages.runs import init_from, load_inputs, split_windows, train_model
 from stages.tracking import Tracker
 from truckvla.training import VAL_METRIC
 
-BASE = MODELS / "base"
-TRUCK_VAL = "targeted"
-# model name -> (training corpus, initialization)
-RUNS = {
-    "sft-targeted": ("targeted", "base"),
-    "sft-general": ("general", "base"),
-    "sft-general-targeted": ("targeted", "sft-general"),
-}
+TRUCK_VAL = SFT_TARGETED.corpus
+STAGE = "sft"
 
 
 def main() -> None:
@@ -35,15 +29,15 @@ def main() -> None:
     tracker = Tracker(p.profile)
     truck_val = split_windows(inputs, TRUCK_VAL, "val")
     summaries = {}
-    for name, (corpus, init) in RUNS.items():
-        hint = (
-            "the base stage (dvc repro base)" if init == "base" else f"{init} (the sft stage trains it first)"
-        )
-        expert, init_id = init_from(MODELS / init, p.expert, inputs.cache.dim, hint)
+    for m in made_by(STAGE):  # catalog order: a model's init comes before it
+        init = model(m.init)
+        hint = init.hint if init.stage != STAGE else f"{init.name} (the sft stage trains it first)"
+        expert, init_id = init_from(init.directory, p.expert, inputs.cache.dim, hint)
+        corpus, name = m.corpus, m.name
         extra = {"truck_val": truck_val} if corpus != TRUCK_VAL else {}
         summaries[name] = train_model(
             name,
-            stage="sft",
+            stage=STAGE,
             params=p,
             train_cfg=cfg,
             expert=expert,

@@ -17,11 +17,6 @@ are independent: `make study` and the Prefect study flow run them side by side, 
 from __future__ import annotations
 
 import argparse
-import fcntl
-import hashlib
-import json
-import tempfile
-from dataclasses import asdict
 from pathlib import Path
 
 from stages.common import StageError, params, run, write_json
@@ -45,33 +40,6 @@ def skip_reason(p: Params, source: str, budget: int, draw: int) -> str | None:
     return None
 
 
-def sweep_key(p: Params, data_hash: str) -> str:
-    """Identifies one sweep: same params and data -> the same parent run."""
-    spec = {
-        "profile": p.profile,
-        "split": asdict(p.split),
-        "expert": asdict(p.expert),
-        "train": asdict(p.sft.train),
-        "eval": asdict(p.eval),
-        "data": data_hash,
-    }
-    return hashlib.md5(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def parent_run_id(tracker, key: str, params: dict) -> str:
-    """The sweep's parent run, created by the first member; a file lock keeps two members started
-    together on this machine from both creating it."""
-    lock = Path(tempfile.gettempdir()) / f"truckvla-sweep-{key}.lock"
-    with lock.open("w") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        found = tracker.runs(f"tags.`sweep.key` = '{key}' and tags.stage = 'sweep-parent'")
-        if found:
-            return found[0].info.run_id
-        parent = tracker.start_run("sweep", params=params, tags={"stage": "sweep-parent", "sweep.key": key})
-        parent.client.set_terminated(parent.run_id, status="FINISHED")
-        return parent.run_id
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("source")
@@ -88,7 +56,8 @@ def main() -> None:
         )
         print(f"sweep {out_dir.name}: skipped ({reason})")
         return
-    # Imported only for members that train: a skipped member finishes in well under a second.
+    # Imported only for members that train: a skipped member finishes in well under a second. The member
+    # module imports no stage module (nor this one): no import circle.
     from stages.sweep_member import train_member
 
     train_member(p, args.source, args.budget, args.draw, out_dir)

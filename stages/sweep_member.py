@@ -1,19 +1,50 @@
-"""One trained member of the data-efficiency sweep (see stages.sweep, which decides whether it runs)."""
+"""One trained member of the data-efficiency sweep (stages.sweep, the stage's entry point, decides
+whether it runs and imports this module; this one imports no stage module)."""
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
+import tempfile
 import time
+from dataclasses import asdict
 from pathlib import Path
 
+from stages.catalog import BASE
 from stages.common import StageError, write_json
-from stages.eval import EXPERTS
-from stages.runs import METRICS_FILE, MODELS, init_from, load_inputs, split_windows, train_model
-from stages.sweep import parent_run_id, sweep_key
+from stages.runs import METRICS_FILE, init_from, load_inputs, split_windows, train_model
 from stages.tracking import TrackedRun, Tracker
 from truckvla.config import Params
 from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores
 from truckvla.training import torch_threads
+
+
+def sweep_key(p: Params, data_hash: str) -> str:
+    """Identifies one sweep: same params and data -> the same parent run."""
+    spec = {
+        "profile": p.profile,
+        "split": asdict(p.split),
+        "expert": asdict(p.expert),
+        "train": asdict(p.sft.train),
+        "eval": asdict(p.eval),
+        "data": data_hash,
+    }
+    return hashlib.md5(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def parent_run_id(tracker, key: str, params: dict) -> str:
+    """The sweep's parent run, created by the first member; a file lock keeps two members started
+    together on this machine from both creating it."""
+    lock = Path(tempfile.gettempdir()) / f"truckvla-sweep-{key}.lock"
+    with lock.open("w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        found = tracker.runs(f"tags.`sweep.key` = '{key}' and tags.stage = 'sweep-parent'")
+        if found:
+            return found[0].info.run_id
+        parent = tracker.start_run("sweep", params=params, tags={"stage": "sweep-parent", "sweep.key": key})
+        parent.client.set_terminated(parent.run_id, status="FINISHED")
+        return parent.run_id
 
 
 def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) -> dict:
@@ -40,7 +71,7 @@ def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) 
         },
     )
     name = f"sweep-{out_dir.name}"
-    expert, init_id = init_from(MODELS / "base", p.expert, inputs.cache.dim, EXPERTS["base"])
+    expert, init_id = init_from(BASE.directory, p.expert, inputs.cache.dim, BASE.hint)
     summary = train_model(
         name,
         stage="sweep",

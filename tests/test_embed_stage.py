@@ -16,9 +16,10 @@ import yaml
 from safetensors import safe_open
 
 from stages.common import StageError, run
-from stages.embed import WindowSource, embed
+from stages.embed import embed
 from stages.embed import main as stage_main
 from stages.ingest import IMAGE_SCHEMA, ingest_file
+from stages.windows import WindowSource
 from truckvla.backbones import (
     BACKBONES,
     FrozenBackbone,
@@ -29,8 +30,8 @@ from truckvla.backbones import (
 )
 from truckvla.cache import ContextCache, OnlineContext, active_cache_dir, read_index
 from truckvla.config import EmbedConfig, load_params
-from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
+from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 

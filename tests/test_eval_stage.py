@@ -17,8 +17,11 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 import stages.eval
+import stages.fvs
 import stages.report
+import stages.runs
 import stages.sweep
+from stages.catalog import model
 from stages.common import StageError
 from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
@@ -207,7 +210,7 @@ def test_tables_bold_the_lowest_mean_per_column(study):
     md, rows = stages.report.table(metrics, stages.report.TABLE1)
     ade = {m: c["k1"]["ade@6.4s"]["mean"] for m, c in metrics["methods"].items()}
     best = min(ade, key=ade.get)
-    line = next(x for x in md.splitlines() if x.startswith(f"| {stages.report.LABELS[best]} |"))
+    line = next(x for x in md.splitlines() if x.startswith(f"| {model(best).label} |"))
     assert line.split(" | ")[3].startswith("**")
     body = [x.split(" | ") for x in md.splitlines()[2:]]
     for c, (group, key, _) in enumerate(stages.report.TABLE1, start=1):
@@ -217,12 +220,63 @@ def test_tables_bold_the_lowest_mean_per_column(study):
             for m, v in metrics["methods"].items()
             if not (oracle and v.get("deterministic"))
         }
-        lowest = {stages.report.LABELS[m] for m, v in means.items() if v == min(means.values())}
+        lowest = {model(m).label for m, v in means.items() if v == min(means.values())}
         bold = {row[0].strip("| ") for row in body if row[c].strip(" |").startswith("**")}
         assert bold == lowest, key  # ties are all bold
     assert len(rows) == 1 + len(metrics["methods"])
     ctrv = next(x for x in md.splitlines() if x.startswith("| CTRV |"))
     assert ctrv.count("—") == 4  # deterministic: no oracle columns, as in the paper
+
+
+def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_differ(
+    study, tmp_path, monkeypatch, mlflow_store
+):
+    """FVS trained with alpha 0.5 (the fvs stage, for real) is evaluated with 0.5 while params say 1.0;
+    metrics.json, the console and report.md say so, and the rollouts are alpha 0.5's, not 1.0's."""
+    import torch
+
+    from truckvla.evaluation import ExpertMethods, candidate_noise
+    from truckvla.steering import load_steering
+
+    root, _ = study
+    copy_workspace(root, tmp_path)
+    shutil.copytree(root / "data/sweep", tmp_path / "data/sweep")
+    set_params(tmp_path, fvs={"alpha": 0.5})
+    run_stage(tmp_path, monkeypatch, mlflow_store, stages.fvs.main)
+    set_params(tmp_path, fvs={"alpha": 1.0}, eval={"workers": 1})
+    out = run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
+    run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
+    proto = json.loads((tmp_path / "data/eval/metrics.json").read_text())["protocol"]
+    steps = load_params(tmp_path / "params.yaml").expert.sample_steps
+    for name in ("fvs-mlp", "fvs-transformer"):
+        assert proto["inference"][name] == {"alpha": 0.5, "sample_steps": steps}
+        note = next(d for d in proto["params_differ"] if d["model"] == name)
+        assert (note["setting"], note["checkpoint"], note["params"]) == ("alpha", 0.5, 1.0)
+        assert f"note: {note['note']}" in out
+    assert {d["model"] for d in proto["params_differ"]} == {"fvs-mlp", "fvs-transformer"}
+    report = (tmp_path / "data/report/report.md").read_text()
+    assert f"| FVS (MLP) | {steps} | 0.5 |" in report
+    assert "params differ:** fvs-mlp is evaluated with its own alpha 0.5 (params fvs.alpha is 1" in report
+    # the eval trajectories are the alpha-0.5 rollouts of the checkpoint, not alpha 1.0's (told apart on
+    # a model whose selected weights are past step 0: an untrained FVS corrects nothing at any alpha)
+    from safetensors.torch import load_file
+
+    trained = [n for n in ("fvs-mlp", "fvs-transformer")
+               if json.loads((tmp_path / "data/models" / n / "metrics.json").read_text())["best_step"] > 0]
+    assert trained, "no FVS model trained with alpha 0.5 was selected past step 0"
+    monkeypatch.chdir(tmp_path)
+    inputs = stages.runs.load_inputs()
+    test, _ = stages.eval.test_windows(load_params(tmp_path / "params.yaml"), inputs)
+    sft, _ = stages.runs.load_trained_expert(tmp_path / "data/models/sft-targeted", inputs.cache.dim, "sft")
+    noise = candidate_noise(len(test), 16, 0)  # eval's seed 0; its trajectories file is candidate 0
+    written = load_file(str(tmp_path / "data/eval/trajectories.safetensors"))
+    for name in trained:
+        fvs, _ = load_steering(tmp_path / "data/models" / name)
+        with stages.eval.torch_threads(1):
+            half, one = (ExpertMethods(sft, steered={name: fvs}, alphas={name: a}).predict(
+                test, inputs.cache, noise)[name][:, 0] for a in (0.5, 1.0))
+        assert torch.allclose(written[name], half, atol=1e-5), name
+        assert float((written[name] - one).abs().max()) > 1e-4, name
 
 
 def test_the_report_is_logged_to_the_study_run(study, mlflow_store):

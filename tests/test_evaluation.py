@@ -106,7 +106,7 @@ def test_one_rollout_serves_the_expert_and_its_residuals_and_matches_best_of():
     )
     torch.manual_seed(1)
     fvs, far = build_steering(fvs_spec), build_steering(far_spec)  # zero-initialized outputs
-    methods = ExpertMethods(e, plain="sft", residuals={"far": far}, steered={"fvs": fvs})
+    methods = ExpertMethods(e, plain="sft", residuals={"far": far}, steered={"fvs": fvs}, alphas={"fvs": 1.0})
     noise = candidate_noise(len(ws), 4, seed=0)
     out = methods.predict(ws, ctx, noise, rows_per_call=8)  # 2 windows per call: chunking is exercised
     assert set(out) == {"sft", "far", "fvs"} and out["sft"].shape == (len(ws), 4, N_FUTURE, 3)

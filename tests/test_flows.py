@@ -13,6 +13,7 @@ from pipeline_helpers import dvc, sh
 
 from pipeline.dvc import stage_graph
 from pipeline.flows import StudyFailed, study, task_runner
+from pipeline.registry import FVS_VARIANTS
 from truckvla.config import load_params
 
 pytest_plugins = ["pipeline_fixtures"]
@@ -217,8 +218,12 @@ def test_the_study_registers_its_fvs_model_as_the_first_champion(smoke_study):
     assert "first version" in smoke_study.flow_result["decision"]
     model_metrics = json.loads((root / "data/models" / champion.tags["variant"] / "metrics.json").read_text())
     assert champion.run_id == model_metrics["mlflow_run_id"]
-    if (root / "data/eval/metrics.json").is_file():
-        methods = json.loads((root / "data/eval/metrics.json").read_text())["methods"]
-        scores = {v: methods[v]["k1"]["ade@6.4s"]["mean"] for v in ("fvs-mlp", "fvs-transformer")}
-        assert champion.tags["metric"] == "test/ade@6.4s"
-        assert float(champion.tags["ade_6.4s"]) == pytest.approx(min(scores.values()), abs=1e-6)
+    # Chosen on validation (the figure the fvs stage recorded with each model), never on test.
+    val = {v: json.loads((root / "data/models" / v / "metrics.json").read_text())["val"]["ade@6.4s"]
+           for v in FVS_VARIANTS}
+    assert champion.tags["variant"] == min(val, key=val.__getitem__)
+    assert champion.tags["decided_on"] == "val/ade@6.4s"
+    assert float(champion.tags["val_ade_6.4s"]) == pytest.approx(min(val.values()), abs=1e-6)
+    methods = json.loads((root / "data/eval/metrics.json").read_text())["methods"]
+    test = methods[champion.tags["variant"]]["k1"]["ade@6.4s"]["mean"]
+    assert float(champion.tags["test_ade_6.4s"]) == pytest.approx(test, abs=1e-6)  # logged, for information

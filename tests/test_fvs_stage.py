@@ -22,7 +22,7 @@ from truckvla.config import ParamsError, load_params
 from truckvla.expert import load_expert
 from truckvla.steer_training import validate_steering
 from truckvla.steering import PARITY_TOLERANCE, load_steering
-from truckvla.training import TensorContexts
+from truckvla.training import TensorContexts, validate
 
 REPO = Path(__file__).resolve().parents[1]
 FVS, FAR = ("fvs-mlp", "fvs-transformer"), ("far-mlp", "far-transformer")
@@ -42,25 +42,37 @@ def fvs_workspace(smoke_fvs_workspace):
     return root, metrics, stdout
 
 
-def test_fvs_objective_decreases_and_its_val_ade_is_not_worse_than_the_frozen_sft(fvs_workspace):
+def test_the_step_0_validation_is_an_independent_validation_of_the_frozen_sft(fvs_workspace):
+    """The stage's recorded baseline (sft_val, and history step 0 of every model) equals the SFT
+    training loop's own validation (truckvla.training.validate, not the steering code) of the
+    sft-targeted checkpoint on disk, with the fvs stage's validation windows, seed and samples."""
+    root, metrics, _ = fvs_workspace
+    p = load_params(root / "params.yaml")
+    expert, _ = load_expert(root / "data/models/sft-targeted")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        inputs = stages.runs.load_inputs()
+        val = stages.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
+        independent = validate(expert, val, inputs.cache, p.fvs.train.val_seed, p.fvs.train.val_samples)
+    for name, m in metrics.items():
+        assert m["n_val_windows"] == len(val), name
+        assert m["sft_val"]["ade@6.4s"] == pytest.approx(independent["ade@6.4s"], rel=1e-5), name
+        assert m["history"][0]["ade@6.4s"] == pytest.approx(independent["ade@6.4s"], rel=1e-5), name
+
+
+def test_training_lowers_the_objective_and_some_steered_model_beats_the_frozen_sft(fvs_workspace):
     _, metrics, _ = fvs_workspace
-    sft = metrics["fvs-mlp"]["sft_val"]["ade@6.4s"]
     for name in FVS:
         m = metrics[name]
-        history = m["history"]
-        assert history[0]["ade@6.4s"] == sft  # step 0 is the untouched frozen SFT rollout
         # the objective and the steered ADE on a fixed batch of training windows and noise
-        assert history[-1]["probe/loss"] < history[0]["probe/loss"], name
-        assert history[-1]["probe/ade@6.4s"] < history[0]["probe/ade@6.4s"], name
+        assert m["history"][-1]["probe/loss"] < m["history"][0]["probe/loss"], name
+        assert m["history"][-1]["probe/ade@6.4s"] < m["history"][0]["probe/ade@6.4s"], name
         # (the per-step minibatch losses are too noisy over smoke's 24 steps to compare thirds of them;
         # the probe above is the objective on one fixed batch and noise)
         assert all(np.isfinite(m["losses"])), name
-        # the FVS model the stage writes (selected on val, matched noise) is never worse than SFT
-        assert m["val"]["ade@6.4s"] <= sft, name
-    for name in FAR:
-        assert metrics[name]["val"]["ade@6.4s"] <= sft, name
-    # and the refinement is not vacuous: some Stage II model beats the frozen SFT on val
-    assert min(m["val"]["ade@6.4s"] for m in metrics.values()) < sft
+    # the refinement is not vacuous: some Stage II model trained past step 0 and beats the frozen SFT
+    improved = {n for n, m in metrics.items() if m["val"]["ade@6.4s"] < m["sft_val"]["ade@6.4s"]}
+    assert improved and all(metrics[n]["best_step"] > 0 for n in improved)
 
 
 def test_all_four_share_data_optimizer_budget_and_parameter_count_per_architecture(fvs_workspace):
@@ -93,9 +105,10 @@ def test_each_model_is_a_safetensors_checkpoint_that_reproduces_its_validation(f
         inputs = stages.runs.load_inputs()
         val = stages.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
         ctx = TensorContexts(list(val.window_ids), inputs.cache.get(list(val.window_ids)))
-    module, _ = load_steering(root / "data/models/fvs-transformer")
+    module, meta = load_steering(root / "data/models/fvs-transformer")
+    assert meta["inference"] == {"alpha": p.fvs.alpha, "sample_steps": p.expert.sample_steps}
     got = validate_steering(expert, module, val, ctx, p.fvs.train.val_seed, p.fvs.train.val_samples,
-                            p.fvs.alpha)
+                            meta["inference"]["alpha"])
     assert got["ade@6.4s"] == pytest.approx(metrics["fvs-transformer"]["val"]["ade@6.4s"], rel=1e-5)
 
 

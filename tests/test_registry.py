@@ -1,10 +1,11 @@
-"""The FVS model registry on a real sqlite MLflow store: the champion alias moves only for a better model."""
+"""The FVS model registry on a real sqlite MLflow store: the variant and the champion are chosen on
+validation, never on test, and the alias moves only for a better model."""
 
 import json
 
 import pytest
 
-from pipeline.registry import TEST_METRIC, VAL_METRIC, Candidate, register, study_candidate
+from pipeline.registry import DECIDING_METRIC, Candidate, register, study_candidate
 from stages.tracking import Tracker
 from truckvla.config import RegistryConfig
 
@@ -24,9 +25,10 @@ def trained_run(tracker, tmp_path, name: str) -> str:
     return run.run_id
 
 
-def candidate(tracker, tmp_path, name, ade, metric=TEST_METRIC):
-    return Candidate(variant="fvs-mlp", metric=metric, ade=ade, run_id=trained_run(tracker, tmp_path, name),
-                     scores={"fvs-mlp": ade, "fvs-transformer": ade + 0.1})
+def candidate(tracker, tmp_path, name, val_ade, test_ade=None):
+    return Candidate(variant="fvs-mlp", val_ade=val_ade, run_id=trained_run(tracker, tmp_path, name),
+                     val_scores={"fvs-mlp": val_ade, "fvs-transformer": val_ade + 0.1},
+                     test_scores={} if test_ade is None else {"fvs-mlp": test_ade})
 
 
 def champion_version(tracker, cfg) -> str:
@@ -45,7 +47,7 @@ def test_a_worse_model_does_not_move_the_champion_and_a_better_one_does(tracker,
     assert "3.2000" in worse.message() and "3.0000" in worse.message() and "kept" in worse.message()
 
     better = register(tracker.client, cfg, candidate(tracker, tmp_path, "better", 2.5))
-    assert better.promoted and better.champion_version == first.version and better.champion_ade == 3.0
+    assert better.promoted and better.champion_version == first.version and better.champion_val_ade == 3.0
     assert champion_version(tracker, cfg) == better.version
     assert "2.5000" in better.message() and "3.0000" in better.message() and "moved" in better.message()
 
@@ -53,20 +55,23 @@ def test_a_worse_model_does_not_move_the_champion_and_a_better_one_does(tracker,
     versions = tracker.client.search_model_versions(f"name='{cfg.model_name}'")
     assert len(versions) == 3
     decided = tracker.client.get_model_version(cfg.model_name, worse.version)
-    assert decided.tags["ade_6.4s"] == "3.200000" and decided.tags["champion.decision"] == worse.message()
+    assert decided.tags["val_ade_6.4s"] == "3.200000" and decided.tags["champion.decision"] == worse.message()
+    assert decided.tags["decided_on"] == DECIDING_METRIC
     assert decided.source.endswith("/model") and decided.run_id == worse.candidate.run_id
 
 
-def test_an_equal_score_keeps_the_champion_and_test_scores_supersede_val_ones(tracker, tmp_path, request):
+def test_an_equal_score_keeps_the_champion_and_test_figures_never_decide(tracker, tmp_path, request):
     cfg = RegistryConfig(model_name=f"fvs-{request.node.name}"[:60], alias="best")
-    first = register(tracker.client, cfg, candidate(tracker, tmp_path, "val", 2.0, metric=VAL_METRIC))
-    equal = register(tracker.client, cfg, candidate(tracker, tmp_path, "equal", 2.0, metric=VAL_METRIC))
-    assert first.promoted and not equal.promoted
-    on_test = register(tracker.client, cfg, candidate(tracker, tmp_path, "test", 9.0, metric=TEST_METRIC))
-    assert on_test.promoted  # a test-scored model replaces a champion known only on validation
-    back_to_val = register(tracker.client, cfg, candidate(tracker, tmp_path, "val2", 1.0, metric=VAL_METRIC))
-    assert not back_to_val.promoted
-    assert champion_version(tracker, cfg) == on_test.version
+    first = register(tracker.client, cfg, candidate(tracker, tmp_path, "first", 2.0, test_ade=5.0))
+    equal = register(tracker.client, cfg, candidate(tracker, tmp_path, "equal", 2.0, test_ade=1.0))
+    assert first.promoted and not equal.promoted  # a far better test figure does not move the alias
+    worse_val = register(tracker.client, cfg, candidate(tracker, tmp_path, "worse", 2.1, test_ade=0.5))
+    assert not worse_val.promoted
+    assert champion_version(tracker, cfg) == first.version
+    # Both figures are logged: the deciding validation one and the test one, for information.
+    tags = tracker.client.get_model_version(cfg.model_name, worse_val.version).tags
+    assert (tags["val_ade_6.4s"], tags["test_ade_6.4s"]) == ("2.100000", "0.500000")
+    assert "val/ade@6.4s 2.1000 m; test 0.5000 m, for information" in worse_val.message()
 
 
 def write_model(root, variant, val_ade, run_id):
@@ -75,16 +80,36 @@ def write_model(root, variant, val_ade, run_id):
     (d / "metrics.json").write_text(json.dumps({"val": {"ade@6.4s": val_ade}, "mlflow_run_id": run_id}))
 
 
-def test_the_study_candidate_is_the_better_fvs_variant_on_test_else_on_val(tmp_path):
-    write_model(tmp_path, "fvs-mlp", 3.0, "run-mlp")
+def write_eval(root, test_ades):
+    methods = {v: {"k1": {"ade@6.4s": {"mean": ade, "std": 0.1}}} for v, ade in test_ades.items()}
+    (root / "data/eval").mkdir(parents=True)
+    (root / "data/eval/metrics.json").write_text(json.dumps({"protocol": {}, "methods": methods}))
+
+
+def test_the_validation_winner_is_chosen_even_when_it_is_worse_on_test(tmp_path):
+    write_model(tmp_path, "fvs-mlp", 3.0, "run-mlp")  # better on validation ...
     write_model(tmp_path, "fvs-transformer", 3.5, "run-tf")
-    on_val = study_candidate(tmp_path)
-    assert (on_val.variant, on_val.metric, on_val.ade) == ("fvs-mlp", VAL_METRIC, 3.0)
-    assert on_val.run_id == "run-mlp"
-    methods = {v: {"k1": {"ade@6.4s": {"mean": ade, "std": 0.1}}}
-               for v, ade in {"fvs-mlp": 2.9, "fvs-transformer": 2.7, "base": 1.0}.items()}
-    (tmp_path / "data/eval").mkdir(parents=True)
-    (tmp_path / "data/eval/metrics.json").write_text(json.dumps({"protocol": {}, "methods": methods}))
-    on_test = study_candidate(tmp_path)
-    assert (on_test.variant, on_test.metric, on_test.ade) == ("fvs-transformer", TEST_METRIC, 2.7)
-    assert on_test.scores == {"fvs-mlp": 2.9, "fvs-transformer": 2.7}  # only FVS variants compete
+    write_eval(tmp_path, {"fvs-mlp": 2.9, "fvs-transformer": 2.7, "base": 1.0})  # ... worse on test
+    chosen = study_candidate(tmp_path)
+    assert (chosen.variant, chosen.val_ade, chosen.run_id) == ("fvs-mlp", 3.0, "run-mlp")
+    assert chosen.val_scores == {"fvs-mlp": 3.0, "fvs-transformer": 3.5}
+    assert chosen.test_scores == {"fvs-mlp": 2.9, "fvs-transformer": 2.7}  # only FVS variants; information
+    assert chosen.test_ade == 2.9
+
+
+def test_the_choice_is_the_same_with_or_without_eval(tmp_path):
+    write_model(tmp_path, "fvs-mlp", 3.6, "run-mlp")
+    write_model(tmp_path, "fvs-transformer", 3.5, "run-tf")
+    before = study_candidate(tmp_path)
+    write_eval(tmp_path, {"fvs-mlp": 1.0, "fvs-transformer": 9.0})
+    after = study_candidate(tmp_path)
+    assert before.variant == after.variant == "fvs-transformer" and before.test_ade is None
+    assert after.test_ade == 9.0
+
+
+def test_a_model_without_a_validation_figure_is_refused_naming_the_file(tmp_path):
+    d = tmp_path / "data/models/fvs-mlp"
+    d.mkdir(parents=True)
+    (d / "metrics.json").write_text(json.dumps({"mlflow_run_id": "r"}))
+    with pytest.raises(ValueError, match=r"fvs-mlp/metrics.json: no val.ade@6.4s .*dvc repro fvs"):
+        study_candidate(tmp_path)

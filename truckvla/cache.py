@@ -49,9 +49,7 @@ def active_cache_dir(root: str | Path = "data/cache") -> Path:
     """The directory of the backbone the embed stage last wrote (from ``<root>/active.json``)."""
     root = Path(root)
     path = root / ACTIVE_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: no context cache under {root}; {RUN_EMBED}")
-    active = json.loads(path.read_text())
+    active = read_active(root)
     if active.get("online"):
         raise FileNotFoundError(f"{path}: the active backbone {active['backbone_id']} is online and has no "
                                 "cache; build it (truckvla.backbones.build_backbone) and read contexts "
@@ -59,13 +57,26 @@ def active_cache_dir(root: str | Path = "data/cache") -> Path:
     return root / active["directory"]
 
 
-def set_active(root: str | Path, backbone: dict[str, Any]) -> None:
-    """Record ``backbone`` (its backbone.json payload) as the active one under ``root``."""
+def read_active(root: str | Path = "data/cache") -> dict[str, Any]:
+    """``<root>/active.json``: {"backbone_id", "online", "directory" (None when online), "build" (online:
+    the `embed` config that rebuilds the backbone, truckvla.backbones.build_backbone)}."""
+    path = Path(root) / ACTIVE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: no context cache under {root}; {RUN_EMBED}")
+    return json.loads(path.read_text())
+
+
+def set_active(root: str | Path, backbone: dict[str, Any], build: dict[str, Any] | None = None) -> None:
+    """Record ``backbone`` (its backbone.json payload) as the active one under ``root``; an online one
+    also records ``build``, the config that rebuilds it inside training and evaluation."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     online = bool(backbone.get("online"))
+    if online and build is None:
+        raise ValueError(f"online backbone {backbone['backbone_id']}: set_active needs its build config")
     _write_json(root / ACTIVE_FILE, {"backbone_id": backbone["backbone_id"], "online": online,
-                                     "directory": None if online else backbone["backbone_id"]})
+                                     "directory": None if online else backbone["backbone_id"],
+                                     **({"build": build} if online else {})})
 
 
 def read_index(directory: Path) -> dict[str, tuple[str, int, str]]:
@@ -265,12 +276,14 @@ class OnlineContext:
     """The ContextCache ``get`` for an online backbone (one too big to cache): runs it per batch.
 
     ``load(window_ids)`` returns the windows' uint8 images [B, 16, H, W, 3] (RGB, camera-major) and
-    history [B, 16, 3] (stages.embed.WindowSource.load does this for the pipeline's data/windows).
+    history [B, 16, 3] (stages.windows.WindowSource.load does this for the pipeline's data/windows).
     Works with any FrozenBackbone, so it is tested with the embedded default.
     """
 
-    def __init__(self, backbone, load: WindowLoader, window_ids: Iterable[str] | None = None):
+    def __init__(self, backbone, load: WindowLoader, window_ids: Iterable[str] | None = None,
+                 batch_windows: int = 16):
         self.backbone = backbone
+        self.batch_windows = batch_windows  # windows per backbone call: bounds its activation memory
         self.backbone_id: str = backbone.backbone_id
         self.n_tokens: int = backbone.n_tokens
         self.dim: int = backbone.dim
@@ -282,8 +295,13 @@ class OnlineContext:
         return window_id in self._known
 
     def get(self, window_ids: Sequence[str]) -> Tensor:
-        images, history = self._load(window_ids)
-        return self.backbone.encode(images, history)
+        """[B, n_tokens, dim] float32, encoded ``batch_windows`` windows at a time."""
+        ids = list(window_ids)
+        parts = []
+        for start in range(0, len(ids), self.batch_windows):
+            images, history = self._load(ids[start:start + self.batch_windows])
+            parts.append(self.backbone.encode(images, history))
+        return torch.cat(parts) if parts else torch.zeros(0, self.n_tokens, self.dim)
 
 
 def cache_bytes(directory: str | Path) -> int:
@@ -291,5 +309,6 @@ def cache_bytes(directory: str | Path) -> int:
     return sum(p.stat().st_size for p in Path(directory).iterdir() if p.is_file())
 
 
-__all__ = ["ContextCache", "CacheWriter", "OnlineContext", "active_cache_dir", "set_active", "read_index",
+__all__ = ["ContextCache", "CacheWriter", "OnlineContext", "active_cache_dir", "read_active", "set_active",
+           "read_index",
            "cache_bytes"]

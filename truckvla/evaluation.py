@@ -81,7 +81,12 @@ class ExpertMethods:
     plain: str | None = None
     residuals: dict[str, FinalActionResidual] = field(default_factory=dict)
     steered: dict[str, FlowVelocitySteering] = field(default_factory=dict)
-    alpha: float = 1.0
+    alphas: dict[str, float] = field(default_factory=dict)  # each steered model's own alpha (its config.json)
+
+    def __post_init__(self):
+        if set(self.alphas) != set(self.steered):
+            raise ValueError(f"every steered model needs its own alpha: steered {sorted(self.steered)}, "
+                             f"alphas {sorted(self.alphas)}")
 
     @property
     def names(self) -> list[str]:
@@ -96,7 +101,7 @@ class ExpertMethods:
             for name, far in self.residuals.items():
                 out[name] = far.correct(x_final, h_final)
         for name, fvs in self.steered.items():
-            hook = SteeringHook(fvs, self.alpha)
+            hook = SteeringHook(fvs, self.alphas[name])
             out[name] = euler_sample(self.expert, memory, noise, correction=hook).actions
         return out
 

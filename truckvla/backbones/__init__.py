@@ -37,13 +37,17 @@ BACKBONES: dict[str, Callable[[EmbedConfig], FrozenBackbone]] = {
 
 
 def build_backbone(cfg: EmbedConfig) -> FrozenBackbone:
-    """The backbone that ``cfg.backbone`` names, built from the `embed` config."""
+    """The backbone that ``cfg.backbone`` names, built from the `embed` config (online when the backbone
+    is, or when ``cfg.online`` asks for it)."""
     try:
         builder = BACKBONES[cfg.backbone]
     except KeyError:
         known = sorted(BACKBONES)
         raise ValueError(f"embed.backbone: unknown backbone {cfg.backbone!r} (known: {known})") from None
-    return builder(cfg)
+    backbone = builder(cfg)
+    if cfg.online:  # a cacheable backbone asked to run online: same id, same tokens, computed per batch
+        backbone.online = True
+    return backbone
 
 
 __all__ = ["BACKBONES", "N_HISTORY", "N_IMAGES", "FrozenBackbone", "ImageError", "TokenSpan",
