@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.truckvla-installed
 
-.PHONY: setup study test lint bench clean-data
+.PHONY: setup study results test lint bench clean-data
 
 setup: $(STAMP)
 
@@ -24,12 +24,17 @@ JOBS ?= 2  # sweep members run side by side, one torch thread each (dvc repro al
 DVC := env PATH="$(abspath $(BIN)):$$PATH" $(abspath $(BIN))/dvc
 
 study: $(STAMP)
+	@# the logs accepted by retraining (data/retrain.dvc): from the DVC remote, or none yet
+	$(DVC) pull --quiet data/retrain.dvc 2>/dev/null || mkdir -p data/retrain
 	$(DVC) repro eval
 	$(DVC) stage list --name-only | grep '^sweep@' | \
 	  xargs -P $(JOBS) -n 1 $(DVC) --wait-for-lock repro --single-item --quiet
 	$(DVC) repro
 	@echo "Report: data/report/report.md (tables, figures and the paper-vs-this-run claims)."
 	@echo "MLflow UI: $(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath .)/mlflow.db --host 127.0.0.1"
+
+results: $(STAMP)  # docs/results.md from data/report/ (refused when the report is out of date)
+	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.results
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -1,61 +1,89 @@
 # The study's stage graph. Every stage is `python -m stages.<name>`, reads its own params.yaml
-# section (plus the active profile) and writes whole directories. `make study` runs `dvc repro`.
+# sections (plus the active profile's override of each: every profile lists every section) and writes
+# whole directories. `make study` runs `dvc repro`.
+#
+# deps name each stage's whole first-party import closure (a whole package where the stage imports
+# most of it; tests/test_dvc_graph.py computes the closures from the imports and fails naming the
+# stage and the missing file), then its data. params name exactly the sections the stage reads, each
+# with its `profiles.${profile}.<section>` override (a test edits one profile key and checks with
+# `dvc status` that only the stages reading it are stale).
 stages:
   synth:
     cmd: python -m stages.synth
     deps:
+      - stages/__init__.py
+      - stages/common.py
       - stages/synth.py
-      - truckvla/world
+      - truckvla/__init__.py
+      - truckvla/config.py
+      - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/world
     params:
       - profile
-      - profiles.${profile}
       - synth
+      - profiles.${profile}.synth
     outs:
       - data/raw/synth
 
   ingest:
     cmd: python -m stages.ingest
     deps:
+      - stages/__init__.py
+      - stages/common.py
       - stages/ingest.py
+      - truckvla/__init__.py
+      - truckvla/config.py
       - truckvla/logs
       - ${ingest.sources.car}
       - ${ingest.sources.targeted}
       - ${ingest.sources.general}
       - ${ingest.sources.test}
+      - ${orchestration.retrain.accepted_dir}   # logs the retraining flow accepted (data/retrain.dvc)
     params:
       - profile
-      - profiles.${profile}
       - ingest
-      - orchestration.retrain.accepted_dir   # logs the retraining flow accepted join their corpus
+      - profiles.${profile}.ingest
+      - orchestration.retrain.accepted_dir    # a profile cannot move it (truckvla.config refuses)
     outs:
       - data/windows
 
   split:
     cmd: python -m stages.split
     deps:
+      - stages/__init__.py
+      - stages/common.py
       - stages/split.py
+      - truckvla/__init__.py
+      - truckvla/config.py
       - truckvla/splits.py
       - data/windows/windows.parquet
     params:
       - profile
-      - profiles.${profile}
       - split
+      - profiles.${profile}.split
     outs:
       - data/splits
 
   embed:                   # incremental: data/cache persists, only new or changed windows are encoded
     cmd: python -m stages.embed
     deps:
+      - stages/__init__.py
+      - stages/common.py
       - stages/embed.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
       - truckvla/backbones
       - truckvla/cache.py
-      - truckvla/actions.py
+      - truckvla/config.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
       - data/windows
     params:
       - profile
-      - profiles.${profile}
       - embed
+      - profiles.${profile}.embed
     outs:
       - data/cache:
           persist: true
@@ -63,47 +91,69 @@ stages:
   base:
     cmd: python -m stages.base
     deps:
+      - stages/__init__.py
       - stages/base.py
+      - stages/catalog.py
+      - stages/common.py
       - stages/runs.py
       - stages/tracking.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/backbones
+      - truckvla/cache.py
+      - truckvla/config.py
+      - truckvla/datasets.py
       - truckvla/expert.py
       - truckvla/flow.py
-      - truckvla/training.py
-      - truckvla/datasets.py
-      - truckvla/actions.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
       - truckvla/metrics.py
-      - data/windows/windows.parquet
+      - truckvla/training.py
+      - data/windows            # windows.parquet; the images too when the backbone runs online
       - data/splits
       - data/cache
     params:
       - profile
-      - profiles.${profile}
       - expert
+      - profiles.${profile}.expert
       - base
+      - profiles.${profile}.base
     outs:
       - data/models/base
 
   sft:
     cmd: python -m stages.sft
     deps:
-      - stages/sft.py
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/common.py
       - stages/runs.py
+      - stages/sft.py
       - stages/tracking.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/backbones
+      - truckvla/cache.py
+      - truckvla/config.py
+      - truckvla/datasets.py
       - truckvla/expert.py
       - truckvla/flow.py
-      - truckvla/training.py
-      - truckvla/datasets.py
-      - truckvla/actions.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
       - truckvla/metrics.py
-      - data/windows/windows.parquet
+      - truckvla/training.py
+      - data/windows
       - data/splits
       - data/cache
       - data/models/base
     params:
       - profile
-      - profiles.${profile}
       - expert
+      - profiles.${profile}.expert
       - sft
+      - profiles.${profile}.sft
     outs:
       - data/models/sft-targeted
       - data/models/sft-general
@@ -112,31 +162,42 @@ stages:
   fvs:
     cmd: python -m stages.fvs
     deps:
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/common.py
       - stages/fvs.py
       - stages/runs.py
       - stages/tracking.py
-      - truckvla/steering.py
-      - truckvla/steer_training.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/backbones
+      - truckvla/cache.py
+      - truckvla/config.py
+      - truckvla/datasets.py
       - truckvla/expert.py
       - truckvla/flow.py
-      - truckvla/training.py
-      - truckvla/datasets.py
-      - truckvla/actions.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
       - truckvla/metrics.py
-      - data/windows/windows.parquet
+      - truckvla/steer_training.py
+      - truckvla/steering.py
+      - truckvla/training.py
+      - data/windows
       - data/splits
       - data/cache
       - data/models/sft-targeted
     params:
       - profile
-      - profiles.${profile}
       - expert
+      - profiles.${profile}.expert
       - fvs
+      - profiles.${profile}.fvs
     outs:
-      - data/models/fvs-mlp
-      - data/models/fvs-transformer
       - data/models/far-mlp
       - data/models/far-transformer
+      - data/models/fvs-mlp
+      - data/models/fvs-transformer
 
   sweep:                   # data efficiency: SFT from Base on each budget subset, scored on test
     matrix:
@@ -148,60 +209,90 @@ stages:
         - 2
     cmd: python -m stages.sweep ${item.source} ${item.budget} ${item.draw}
     deps:
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/common.py
+      - stages/runs.py
       - stages/sweep.py
       - stages/sweep_member.py
-      - stages/runs.py
       - stages/tracking.py
-      - truckvla/expert.py
-      - truckvla/flow.py
-      - truckvla/training.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/backbones
+      - truckvla/baselines.py
+      - truckvla/cache.py
+      - truckvla/config.py
       - truckvla/datasets.py
       - truckvla/evaluation.py
+      - truckvla/expert.py
+      - truckvla/flow.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
       - truckvla/metrics.py
-      - truckvla/actions.py
-      - data/windows/windows.parquet
+      - truckvla/steering.py
+      - truckvla/training.py
+      - data/windows
       - data/splits
       - data/cache
       - data/models/base
     params:
       - profile
-      - profiles.${profile}
       - split
+      - profiles.${profile}.split
       - expert
+      - profiles.${profile}.expert
       - sft
+      - profiles.${profile}.sft
       - eval
+      - profiles.${profile}.eval
     outs:
       - data/sweep/${item.source}-${item.budget}-${item.draw}
 
   eval:
     cmd: python -m stages.eval
     deps:
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/common.py
       - stages/eval.py
       - stages/runs.py
-      - truckvla/evaluation.py
-      - truckvla/metrics.py
+      - stages/tracking.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/backbones
       - truckvla/baselines.py
-      - truckvla/steering.py
+      - truckvla/cache.py
+      - truckvla/config.py
+      - truckvla/datasets.py
+      - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py
-      - truckvla/actions.py
-      - data/windows/windows.parquet
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
+      - truckvla/metrics.py
+      - truckvla/steering.py
+      - truckvla/training.py
+      - data/windows
       - data/splits
       - data/cache
       - data/models/base
       - data/models/sft-targeted
       - data/models/sft-general
       - data/models/sft-general-targeted
-      - data/models/fvs-mlp
-      - data/models/fvs-transformer
       - data/models/far-mlp
       - data/models/far-transformer
+      - data/models/fvs-mlp
+      - data/models/fvs-transformer
     params:
       - profile
-      - profiles.${profile}
-      - expert
-      - fvs.alpha
+      - expert.sample_steps     # compared with each model's own, never applied
+      - profiles.${profile}.expert
+      - fvs.alpha               # likewise
+      - profiles.${profile}.fvs
       - eval
+      - profiles.${profile}.eval
     outs:
       - data/eval/per_window.parquet
       - data/eval/per_scenario.parquet
@@ -212,16 +303,30 @@ stages:
   report:
     cmd: python -m stages.report
     deps:
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/common.py
       - stages/report.py
       - stages/report_figures.py
+      - stages/tracking.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/baselines.py
+      - truckvla/config.py
+      - truckvla/datasets.py
       - truckvla/evaluation.py
+      - truckvla/expert.py
+      - truckvla/flow.py
+      - truckvla/metrics.py
+      - truckvla/steering.py
+      - truckvla/training.py
       - data/eval
       - data/sweep
       - data/windows
       - data/splits
     params:
       - profile
-      - profiles.${profile}
       - report
+      - profiles.${profile}.report
     outs:
       - data/report

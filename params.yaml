@@ -82,6 +82,7 @@ embed:                   # the frozen backbone and its context cache (see README
   batch_windows: 16      # windows per worker task
   shard_windows: 1024    # windows per safetensors shard
   workers: 0             # processes of one torch thread each; 0 = one per CPU core
+  online: false          # true: no cache; training/eval run the backbone per batch (README "Backbones")
 
 expert:                  # the flow-matching action expert (sized by bench/train.py; see README)
   d_model: 128
@@ -211,7 +212,8 @@ orchestration:           # Prefect flows over the DVC stages (pipeline/flows.py,
     model_name: truckvla-fvs  # MLflow registered model of the study's FVS policy
     alias: champion           # moved to a new version only when it beats the current one on ADE@6.4s
 
-profiles:
+profiles:                # every profile lists every section ({} = no override): dvc.yaml tracks
+                         # profiles.${profile}.<section> for each section a stage reads
   smoke:                 # the test suite's end-to-end profile: a few minutes
     synth:
       duration_s: 10.0
@@ -227,11 +229,13 @@ profiles:
       test:
         accident: 2
         construction: 2
+    ingest: {}
     split:
       val_fraction: 0.25
       budgets:           # a subset of the base budgets (dvc.yaml's sweep matrix); 100 and 200 are skipped
         - 2
         - 10
+    embed: {}
     expert:
       d_model: 64
     base:
@@ -263,7 +267,20 @@ profiles:
         val_samples: 4
     eval:
       windows_per_scenario: 3
-  default: {}
+    report: {}
+    orchestration: {}
+  default:
+    synth: {}
+    ingest: {}
+    split: {}
+    embed: {}
+    expert: {}
+    base: {}
+    sft: {}
+    fvs: {}
+    eval: {}
+    report: {}
+    orchestration: {}
   paper:                 # the paper's scenario counts (needs a large machine)
     synth:
       car:
@@ -272,3 +289,13 @@ profiles:
         general: 4000
       general:
         general: 14891
+    ingest: {}
+    split: {}
+    embed: {}
+    expert: {}
+    base: {}
+    sft: {}
+    fvs: {}
+    eval: {}
+    report: {}
+    orchestration: {}

@@ -91,6 +91,22 @@ def dvc_env() -> dict[str, str]:
     return {**os.environ, "PATH": path, "DVC_NO_ANALYTICS": "1"}
 
 
+class DvcFailed(RuntimeError):
+    """A plain dvc command (add, push, ...) failed; the message quotes its output and says what to fix."""
+
+
+def run_dvc(root: str | Path, *args: str, hint: str = "") -> str:
+    """`dvc <args>` in `root`; returns its output, or raises DvcFailed quoting it (and `hint`)."""
+    cmd = [sys.executable, "-m", "dvc", *args]
+    done = subprocess.run(cmd, cwd=root, env=dvc_env(), capture_output=True, text=True,
+                          stdin=subprocess.DEVNULL)
+    if done.returncode != 0:
+        out = (done.stdout + done.stderr).strip()[-3000:]
+        raise DvcFailed(f"`dvc {' '.join(args)}` in {root} failed (exit status {done.returncode}): {out}"
+                        + (f"\n{hint}" if hint else ""))
+    return done.stdout
+
+
 def log_path(root: str | Path, log_dir: str, stage: str) -> Path:
     return Path(root) / log_dir / f"{stage}.log"
 

@@ -8,10 +8,16 @@ general). Each is checked the way ingest reads it (topics, metadata, at least on
 the ego vehicle its corpus expects and for a scenario id no corpus has yet — a test scenario must never
 be trained on. A log that passes moves to `<accepted_dir>/<corpus>/`, which ingest reads as extra
 logs of that corpus (the test corpus is never extended); one that fails moves to
-`<quarantine_dir>/<corpus>/` beside a `<name>.reason.json`, and the run goes on. Then the study flow
-reruns through DVC (ingest forced: the accepted logs are not a declared dep of it in dvc.yaml, and
-DVC decides the rest), and its new FVS model becomes the registry's champion only if it beats the
-current one on ADE@6.4s (pipeline/registry.py).
+`<quarantine_dir>/<corpus>/` beside a `<name>.reason.json`, and the run goes on.
+
+The accepted logs are versioned data: `<accepted_dir>` is tracked by DVC (`data/retrain.dvc`) and is a
+declared dep of ingest in dvc.yaml. The flow runs `dvc add` on it, reruns the study through DVC (which
+finds ingest stale by itself and decides the rest), lets the registry decide on the new FVS model
+(pipeline/registry.py: on validation, never test), and pushes the data to the DVC remote of
+.dvc/config (default: the directory `../truckvla-dvc-storage` beside the checkout; override with
+`dvc remote modify --local storage url <dir or URL>`). The tree is then pinned by committing the
+two files it changed: `git add dvc.lock data/retrain.dvc && git commit` (the returned `pin`); a clone
+of that commit reproduces the retrained study with `dvc pull`.
 """
 
 from __future__ import annotations
@@ -25,12 +31,13 @@ from pathlib import Path
 
 from prefect import flow, get_run_logger, task
 
+from pipeline.dvc import run_dvc
 from pipeline.flows import study, study_params, task_runner
 from truckvla.config import Params
 
 DEPLOYMENT = "scheduled-retraining"
 CORPUS_VEHICLE = {"car": "car", "targeted": "truck", "general": "truck"}  # training corpus -> ego vehicle
-PENDING = "pending.json"  # accepted logs that no successful study run has ingested yet
+PENDING = ".accepted-pending.json"  # in the drop dir: accepted logs no successful run has ingested yet
 
 
 @dataclass
@@ -104,7 +111,7 @@ def take_in_new_logs(root: str) -> Intake:
     cfg = params.orchestration.retrain
     drop, accepted_dir = root_path / cfg.drop_dir, root_path / cfg.accepted_dir
     quarantine_dir = root_path / cfg.quarantine_dir
-    pending_file = accepted_dir / PENDING
+    pending_file = drop / PENDING
     pending = read_pending(pending_file)
     known = known_scenarios(root_path, pending)
     intake = Intake()
@@ -125,28 +132,56 @@ def take_in_new_logs(root: str) -> Intake:
         log = {"file": str(target.relative_to(root_path)), "corpus": corpus, "scenarios": sorted(scenarios)}
         intake.accepted.append(log)
         pending.append(log)
+        pending_file.parent.mkdir(parents=True, exist_ok=True)
         pending_file.write_text(json.dumps(pending, indent=2) + "\n")  # at once: survives a crash
         logger.info("accepted %s into corpus %s", relative, corpus)
     return intake
 
 
+def dvc_file(accepted_dir: str) -> str:
+    """The DVC file that versions the accepted logs (committed to git)."""
+    return f"{accepted_dir.rstrip('/')}.dvc"
+
+
+@task(name="version-accepted-logs")
+def version_accepted_logs(root: str, accepted_dir: str) -> None:
+    """`dvc add` the accepted logs: data/retrain.dvc records their hash, the DVC cache holds them."""
+    Path(root, accepted_dir).mkdir(parents=True, exist_ok=True)
+    run_dvc(root, "add", "--quiet", accepted_dir)
+
+
+@task(name="push-data")
+def push_data(root: str) -> None:
+    """Every DVC-tracked file of the study (accepted logs and stage outputs) to the default remote."""
+    hint = ("the DVC remote is configured in .dvc/config (`dvc remote list`); set one with `dvc remote add "
+            "-d storage <dir or URL>`, or move it with `dvc remote modify --local storage url ...`")
+    run_dvc(root, "push", "--quiet", hint=hint)
+
+
 @flow(name="truckvla-retrain")
 def retrain(root: str = ".") -> dict:
-    """Take in new logs, rerun the study through DVC if any were accepted, and let the registry decide."""
+    """Take in new logs and, if any were accepted, version them, rerun the study through DVC, let the
+    registry decide, and push the data to the DVC remote."""
     logger = get_run_logger()
     root = str(Path(root).resolve())
     params = study_params(root)
+    cfg = params.orchestration.retrain
     intake = take_in_new_logs(root)
-    pending_file = Path(root) / params.orchestration.retrain.accepted_dir / PENDING
+    pending_file = Path(root) / cfg.drop_dir / PENDING
     pending = read_pending(pending_file)  # this run's logs and any a failed earlier run left
     if not pending:
         logger.info("no new logs (%d quarantined): nothing to retrain", len(intake.quarantined))
-        return {"accepted": [], "quarantined": intake.quarantined, "decision": None}
+        return {"accepted": [], "quarantined": intake.quarantined, "decision": None, "pin": None}
+    version_accepted_logs(root, cfg.accepted_dir)
     runner = task_runner(params.orchestration)
-    out = study.with_options(task_runner=runner)(root=root, force=["ingest"])
+    out = study.with_options(task_runner=runner)(root=root)
+    push_data(root)
     pending_file.unlink()
-    logger.info("retrained on %d new logs: %s", len(pending), out["decision"])
-    return {"accepted": pending, "quarantined": intake.quarantined, "decision": out["decision"]}
+    pin = (f"git add dvc.lock {dvc_file(cfg.accepted_dir)} && "
+           f"git commit -m 'retrain on {len(pending)} new logs'")
+    logger.info("retrained on %d new logs: %s; data pushed to the DVC remote; pin it with: %s", len(pending),
+                out["decision"], pin)
+    return {"accepted": pending, "quarantined": intake.quarantined, "decision": out["decision"], "pin": pin}
 
 
 def deployment(root: str | Path):

@@ -32,6 +32,7 @@ def repo_copy(root: Path, profile: str = "smoke") -> Path:
     from pipeline.flows import set_profile
 
     set_profile(root, profile)
+    (root / "data/retrain").mkdir(parents=True, exist_ok=True)  # data/retrain.dvc: no accepted logs yet
     sh(["git", "init", "-q"], root)
     sh(["git", "add", "-A"], root)
     sh(["git", "-c", "user.email=ci@truckvla", "-c", "user.name=ci", "commit", "-qm", "clone"], root)

@@ -114,6 +114,22 @@ def test_a_profile_cannot_move_the_ingest_sources_that_dvc_tracks():
     assert "ingest.sources" in _error(data, profile="smoke")
 
 
+def test_a_profile_cannot_move_the_accepted_logs_dir_that_dvc_tracks():
+    data = raw()
+    data["profiles"]["smoke"]["orchestration"] = {"retrain": {"accepted_dir": "elsewhere"}}
+    message = _error(data, profile="smoke")
+    assert "profiles.smoke.orchestration.retrain.accepted_dir: dvc.yaml reads" in message
+
+
+@pytest.mark.parametrize("profile", ["smoke", "default", "paper"])
+def test_every_profile_must_list_every_section_that_dvc_tracks(profile):
+    """dvc.yaml tracks profiles.${profile}.<section>; DVC refuses a params key that does not exist."""
+    data = raw()
+    del data["profiles"][profile]["fvs"]
+    message = _error(data, profile="smoke")  # any profile missing a section is refused, active or not
+    assert f"profiles.{profile}.fvs: missing; every profile lists every section (write `fvs: {{}}`" in message
+
+
 def test_missing_or_malformed_file_is_named(tmp_path):
     with pytest.raises(ParamsError, match="not found"):
         load_params(tmp_path / "params.yaml")

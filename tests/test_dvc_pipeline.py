@@ -34,6 +34,7 @@ def smoke_repo(tmp_path_factory):
             (root / name).write_bytes((REPO / name).read_bytes())
     params = (root / "params.yaml").read_text().replace("profile: default", "profile: smoke", 1)
     (root / "params.yaml").write_text(params)
+    (root / "data/retrain").mkdir(parents=True, exist_ok=True)  # data/retrain.dvc: no accepted logs yet
     sh(["git", "init", "-q"], root)
     sh(["git", "add", "-A"], root)
     sh(["git", "-c", "user.email=ci@truckvla", "-c", "user.name=ci", "commit", "-qm", "clone"], root)
@@ -95,3 +96,72 @@ def test_the_same_params_give_the_same_logs(smoke_repo, tmp_path):
     sh(["dvc", "repro", "--force", "--single-item", "synth"], copy)
     sh(["dvc", "repro", "--force", "--single-item", "ingest"], copy)
     assert (copy / "data/windows/windows.parquet").read_bytes() == first
+
+
+ALL_TRAINED = {"base", "sft", "fvs", "eval", *SWEEP}
+# (a key of the active profile's override, a new value, exactly the stages that read it and so go stale)
+PROFILE_EDITS = [
+    ("profiles.smoke.synth.duration_s", 11.0, {"synth"}),
+    ("profiles.smoke.ingest.strict", True, {"ingest"}),
+    ("profiles.smoke.split.val_fraction", 0.3, {"split", *SWEEP}),
+    ("profiles.smoke.embed.batch_windows", 8, {"embed"}),
+    ("profiles.smoke.expert.n_heads", 2, ALL_TRAINED),
+    ("profiles.smoke.base.train.lr", 2.0e-3, {"base"}),
+    ("profiles.smoke.sft.train.lr", 1.0e-4, {"sft", *SWEEP}),
+    ("profiles.smoke.fvs.lambda_b", 2.0, {"fvs", "eval"}),  # eval compares fvs.alpha with each model's
+    ("profiles.smoke.eval.windows_per_scenario", 2, {"eval", *SWEEP}),
+    ("profiles.smoke.report.qualitative_windows", 2, {"report"}),
+    ("profiles.smoke.orchestration.retries", 5, set()),  # no stage reads orchestration (but accepted_dir)
+    ("profiles.paper.fvs.lambda_b", 2.0, set()),  # not the active profile
+]
+
+
+def stale_stages(repo) -> set[str]:
+    return set(json.loads(sh(["dvc", "status", "--json"], repo).stdout))
+
+
+def test_editing_one_profile_key_stales_exactly_the_stages_that_read_it(smoke_repo, tmp_path):
+    """Params are tracked per section a stage reads, with the profile's override of that section."""
+    import yaml
+
+    copy = tmp_path / "repo"
+    shutil.copytree(smoke_repo, copy, symlinks=True)
+    original = (copy / "params.yaml").read_text()
+    assert stale_stages(copy) == set()
+    for key, value, readers in PROFILE_EDITS:
+        raw = yaml.safe_load(original)
+        *path, last = key.split(".")
+        node = raw
+        for part in path:
+            node = node.setdefault(part, {})
+        assert node.get(last) != value, key
+        node[last] = value
+        (copy / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+        assert stale_stages(copy) == readers, key
+    (copy / "params.yaml").write_text(original)
+    assert stale_stages(copy) == set()
+
+
+def test_make_results_writes_docs_results_md_from_the_report_and_refuses_a_stale_one(smoke_repo, tmp_path):
+    copy = tmp_path / "repo"
+    shutil.copytree(smoke_repo, copy, symlinks=True)
+    provenance = json.loads((copy / "data/report/provenance.json").read_text())
+    commit = sh(["git", "rev-parse", "HEAD"], copy).stdout.strip()
+    assert provenance["git.commit"] == commit and provenance["profile"] == "smoke"
+    sh([sys.executable, "-m", "pipeline.results"], copy)  # what `make results` runs
+    page = (copy / "docs/results.md").read_text()
+    assert f"git commit `{commit}`" in page and f"params hash `{provenance['params_hash']}`" in page
+    report = (copy / "data/report/report.md").read_text()
+    claims = next(line for line in report.splitlines() if line.startswith("| Targeted SFT vs Base: ADE"))
+    assert claims in page  # the numbers come from the run's report, verbatim
+    assert "](results/data_sweep.png)" in page
+    figure = (copy / "data/report/data_sweep.png").read_bytes()
+    assert (copy / "docs/results/data_sweep.png").read_bytes() == figure
+    # a report that no longer matches the params is refused, naming what to run
+    params = (copy / "params.yaml").read_text()
+    (copy / "params.yaml").write_text(params.replace("qualitative_windows: 4", "qualitative_windows: 3"))
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    failed = subprocess.run([sys.executable, "-m", "pipeline.results"], cwd=copy, capture_output=True,
+                            text=True, env=env)
+    assert failed.returncode == 1
+    assert "data/report is out of date (report changed, `dvc status`): run the study first" in failed.stderr

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from pipeline_helpers import dvc, free_port, repo_copy, spawn, stop, wait_for_http
+from pipeline_helpers import dvc, free_port, repo_copy, sh, spawn, stop, wait_for_http
 
 from pipeline.retrain import DEPLOYMENT, take_in_new_logs
 from truckvla.config import load_params
@@ -173,12 +173,32 @@ def test_retraining_on_new_logs_reruns_the_study_and_the_champion_moves_only_if_
     versions = client.search_model_versions(f"name='{registry.model_name}'")
     assert len(versions) == 2
     new = max(versions, key=lambda v: int(v.version))
-    old_ade, new_ade = float(champion_before.tags["ade_6.4s"]), float(new.tags["ade_6.4s"])
+    old_ade, new_ade = float(champion_before.tags["val_ade_6.4s"]), float(new.tags["val_ade_6.4s"])
     assert out["decision"] == new.tags["champion.decision"]
     assert f"{old_ade:.4f}" in out["decision"] and f"{new_ade:.4f}" in out["decision"]
     champion_after = client.get_model_version_by_alias(registry.model_name, registry.alias)
-    assert new.tags["metric"] == champion_before.tags["metric"]
+    assert new.tags["decided_on"] == champion_before.tags["decided_on"] == "val/ade@6.4s"
     expected = new.version if new_ade < old_ade else champion_before.version
     assert str(champion_after.version) == str(expected)
+    # The accepted log is versioned data: the flow leaves the tree so that committing dvc.lock and
+    # data/retrain.dvc pins it, and pushed everything to the DVC remote of .dvc/config (the default
+    # directory beside the checkout). A clone of that commit pulls it and reruns nothing.
+    assert out["pin"].startswith("git add dvc.lock data/retrain.dvc && git commit")
+    sh(["git", "add", "dvc.lock", "data/retrain.dvc"], root)
+    sh(["git", "-c", "user.email=ci@truckvla", "-c", "user.name=ci", "commit", "-qm", "retrain"], root)
+    assert sh(["git", "status", "--porcelain"], root).stdout == ""  # nothing else to pin
+    assert "nfiles: 1" in sh(["git", "show", "HEAD:data/retrain.dvc"], root).stdout  # the accepted log
+    clone = root.parent / "retrained-clone"  # beside the original: the default remote resolves the same
+    sh(["git", "clone", "-q", str(root), str(clone)], root.parent)
+    assert not (clone / "data/retrain/targeted/new-construction.mcap").exists()
+    dvc("pull", cwd=clone)
+    assert (clone / "data/retrain/targeted/new-construction.mcap").read_bytes() == (
+        root / "data/retrain/targeted/new-construction.mcap").read_bytes()
+    assert "Data and pipelines are up to date" in dvc("status", cwd=clone).stdout
+    again = dvc("repro", cwd=clone).stdout
+    assert "Running stage" not in again and "Stage 'ingest' didn't change, skipping" in again
+    assert (clone / "data/windows/windows.parquet").read_bytes() == (
+        root / "data/windows/windows.parquet").read_bytes()
+
     # Nothing new: nothing reruns.
     assert retrain(root=str(root))["decision"] is None

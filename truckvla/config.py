@@ -251,6 +251,7 @@ class EmbedConfig:
     batch_windows: int  # windows per worker task (16 images each; one backbone forward per window)
     shard_windows: int  # windows per safetensors shard of the cache
     workers: int  # processes, each with one torch thread; 0 = one per CPU core
+    online: bool = False  # run even a cacheable backbone inside training/eval (truckvla.cache.OnlineContext)
 
     def __post_init__(self):
         for name in ("grid", "dim", "input_height", "input_width", "batch_windows", "shard_windows"):
@@ -515,13 +516,30 @@ def params_from_dict(raw: Mapping[str, Any], profile: str | None = None, source:
     for name in profiles:
         if name not in PROFILES:
             raise ParamsError(f"{source}: profiles.{name}: unknown profile (known: {list(PROFILES)})")
-    overrides = profiles.get(active) or {}
     base = {k: v for k, v in raw.items() if k not in ("profile", "profiles")}
+    _check_profiles_list_every_section(profiles, base, source)
+    overrides = profiles.get(active) or {}
     _check_override_keys(overrides, base, f"profiles.{active}", source)
     _check_sweep_matrix(overrides, base, f"profiles.{active}", source)
     merged = _deep_merge(base, overrides)
     merged["profile"] = active
     return _build(Params, merged, "", source)
+
+
+def _check_profiles_list_every_section(profiles: Mapping[str, Any], base: Mapping[str, Any],
+                                       source: str) -> None:
+    """dvc.yaml tracks `profiles.${profile}.<section>` for each section a stage reads, and DVC refuses a
+    params key that does not exist, so every profile names every section (`{}`: no override)."""
+    for name, over in profiles.items():
+        if not isinstance(over, dict):
+            raise ParamsError(f"{source}: profiles.{name}: expected a mapping of section -> overrides")
+        missing = [section for section in base if section not in over]
+        if missing:
+            raise ParamsError(
+                f"{source}: profiles.{name}.{missing[0]}: missing; every profile lists every section "
+                f"(write `{missing[0]}: {{}}` for no override) because dvc.yaml tracks "
+                f"profiles.${{profile}}.<section> per stage"
+            )
 
 
 def _check_sweep_matrix(over: Mapping[str, Any], base: Mapping[str, Any], path: str, source: str) -> None:
@@ -548,6 +566,11 @@ def _check_override_keys(over: Any, base: Any, path: str, source: str) -> None:
     for key, value in over.items():
         if key not in base:
             raise ParamsError(f"{source}: {path}.{key}: unknown key (known: {sorted(base)})")
+        if f"{path}.{key}".endswith("orchestration.retrain.accepted_dir"):
+            raise ParamsError(
+                f"{source}: {path}.{key}: dvc.yaml reads the accepted logs' directory as a stage dep, "
+                "so it cannot vary by profile; set it in the base `orchestration:` section"
+            )
         if f"{path}.{key}".endswith("ingest.sources"):
             raise ParamsError(
                 f"{source}: {path}.{key}: dvc.yaml reads ingest.sources as stage deps, "
