@@ -253,13 +253,17 @@ def write_ros2(
             for i, c in enumerate(CAMERAS)
         ]
         msgs.append((START_NS, "/tf_static", "tf2_msgs/msg/TFMessage", {"transforms": mounts}))
-    msgs.sort(key=lambda m: m[0])
+    _write_ros2_messages(path, msgs, metadata, chunk_size)
+
+
+def _write_ros2_messages(path, msgs, metadata: dict | None, chunk_size: int) -> None:
+    """[(log_time, topic, datatype, message dict)] -> a ROS 2 MCAP, in log_time order (as recorded)."""
     with open(path, "wb") as f:
         writer = Ros2Writer(f, chunk_size=chunk_size)
         schemas = {name: writer.register_msgdef(name, text) for name, text in MSGDEFS.items()}
         if metadata is not None:
             writer.add_metadata("scenario", metadata)
-        for lt, topic, datatype, msg in msgs:
+        for lt, topic, datatype, msg in sorted(msgs, key=lambda m: m[0]):
             writer.write_message(topic, schemas[datatype], msg, log_time=lt, publish_time=lt)
         writer.finish()
 
@@ -356,13 +360,6 @@ def write_ros2_copy(log, path, map_to_odom=(3.0, -2.0, 0.3), chunk_size: int = 1
         ns = log.t0_ns + int(round(t * 1e9))
         tf = _tf(ns, "odom", "base_link", *compose(back, tuple(p)))
         msgs.append((ns, "/tf", "tf2_msgs/msg/TFMessage", {"transforms": [tf]}))
-    msgs.sort(key=lambda m: m[0])
-    with open(path, "wb") as f:
-        writer = Ros2Writer(f, chunk_size=chunk_size)
-        schemas = {name: writer.register_msgdef(name, text) for name, text in MSGDEFS.items()}
-        writer.add_metadata("scenario", dict(log.metadata))
-        static = {"transforms": [_tf(log.t0_ns, "map", "odom", *map_to_odom)]}
-        writer.write_message("/tf_static", schemas["tf2_msgs/msg/TFMessage"], static, log_time=log.t0_ns)
-        for lt, topic, datatype, msg in msgs:
-            writer.write_message(topic, schemas[datatype], msg, log_time=lt, publish_time=lt)
-        writer.finish()
+    static = {"transforms": [_tf(log.t0_ns, "map", "odom", *map_to_odom)]}
+    msgs.append((log.t0_ns, "/tf_static", "tf2_msgs/msg/TFMessage", static))
+    _write_ros2_messages(path, msgs, dict(log.metadata), chunk_size)
