@@ -37,8 +37,15 @@ ingest:
       front_wide: /camera/front_wide/compressed
       cross_right: /camera/cross_right/compressed
       front_tele: /camera/front_tele/compressed
-    pose: /ego/pose
+    pose:                # the ego pose (README "Your own MCAP logs" has ROS 2 examples)
+      topic: /ego/pose
+      kind: pose         # pose | odometry | transform (TF: chained from world_frame to vehicle_frame)
+      world_frame: world
+      vehicle_frame: base_link
+      time_source: header  # header | log_time: the clock every topic of the log is read by
+      static_topic: null # transform kind: static transforms, e.g. /tf_static
     metadata: scenario
+  scenario_table: null   # CSV/parquet sidecar: file or scenario_id -> family, vehicle[, corpus]
   window:
     rate_hz: 1.0
     history: 16
@@ -75,6 +82,7 @@ embed:                   # the frozen backbone and its context cache (see README
   batch_windows: 16      # windows per worker task
   shard_windows: 1024    # windows per safetensors shard
   workers: 0             # processes of one torch thread each; 0 = one per CPU core
+  online: false          # true: no cache; training/eval run the backbone per batch (README "Backbones")
 
 expert:                  # the flow-matching action expert (sized by bench/train.py; see README)
   d_model: 128
@@ -207,7 +215,8 @@ orchestration:           # Prefect flows over the DVC stages (pipeline/flows.py,
     model_name: truckvla-fvs  # MLflow registered model of the study's FVS policy
     alias: champion           # moved to a new version only when it beats the current one on ADE@6.4s
 
-profiles:
+profiles:                # every profile lists every section ({} = no override): dvc.yaml tracks
+                         # profiles.${profile}.<section> for each section a stage reads
   smoke:                 # the test suite's end-to-end profile: a few minutes
     synth:
       duration_s: 10.0
@@ -223,11 +232,13 @@ profiles:
       test:
         accident: 2
         construction: 2
+    ingest: {}
     split:
       val_fraction: 0.25
       budgets:           # a subset of the base budgets (dvc.yaml's sweep matrix); 100 and 200 are skipped
         - 2
         - 10
+    embed: {}
     expert:
       d_model: 64
     base:
@@ -259,7 +270,20 @@ profiles:
         val_samples: 4
     eval:
       windows_per_scenario: 3
-  default: {}
+    report: {}
+    orchestration: {}
+  default:
+    synth: {}
+    ingest: {}
+    split: {}
+    embed: {}
+    expert: {}
+    base: {}
+    sft: {}
+    fvs: {}
+    eval: {}
+    report: {}
+    orchestration: {}
   paper:                 # the paper's scenario counts (needs a large machine)
     synth:
       car:
@@ -268,3 +292,13 @@ profiles:
         general: 4000
       general:
         general: 14891
+    ingest: {}
+    split: {}
+    embed: {}
+    expert: {}
+    base: {}
+    sft: {}
+    fvs: {}
+    eval: {}
+    report: {}
+    orchestration: {}

@@ -8,12 +8,12 @@ comparison. One MLflow run (model `base`).
 
 from __future__ import annotations
 
+from stages.catalog import BASE, SFT_TARGETED
 from stages.common import StageError, params, run
 from stages.runs import load_inputs, new_expert, split_windows, train_model
 from stages.tracking import Tracker
 
-NAME = "base"
-TRUCK_VAL = "targeted"
+TRUCK_VAL = SFT_TARGETED.corpus  # Base is also validated on the truck windows SFT is selected on
 
 
 def main() -> None:
@@ -32,8 +32,8 @@ def main() -> None:
     if p.expert.flow_scale == "fitted":  # the flow space of Base and of every model fine-tuned from it
         expert.fit_flow_scale(train.actions, inputs.cache.get(list(train.window_ids)))
     train_model(
-        NAME,
-        stage="base",
+        BASE.name,
+        stage=BASE.stage,
         params=p,
         train_cfg=cfg.train,
         expert=expert,

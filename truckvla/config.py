@@ -76,9 +76,47 @@ class SynthConfig:
 
 
 @dataclass(frozen=True)
+class PoseSpec:
+    """Where and how a log carries the ego vehicle-control-point pose (params `ingest.topics.pose`).
+
+    topic: the pose topic (~10 Hz or faster); kind: what its messages are (the schemas of each kind:
+        truckvla.logs.topics.POSE_KINDS).
+    world_frame: the fixed frame the poses are expressed in ("world", "map", "odom").
+    vehicle_frame: the vehicle's frame: the child frame of odometry and of the transform chain
+        (other transforms on the topic, e.g. sensor mounts, are ignored); a pose-kind message must
+        not be expressed in it.
+    time_source: the clock every topic of the log is read by: "header" (each message's own stamp;
+        log_time where it is unset) or "log_time" (the recorder's receive time).
+    static_topic: transform kind: the topic of static transforms (ROS 2: "/tf_static"), or None.
+    """
+
+    topic: str = "/ego/pose"
+    kind: Literal["pose", "odometry", "transform"] = "pose"
+    world_frame: str = "world"
+    vehicle_frame: str = "base_link"
+    time_source: Literal["header", "log_time"] = "header"
+    static_topic: str | None = None
+
+    def __post_init__(self) -> None:
+        for key in ("kind", "time_source"):
+            allowed = typing.get_args(typing.get_type_hints(PoseSpec)[key])
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{key}: expected one of {list(allowed)}, got {getattr(self, key)!r}")
+        for key in ("topic", "world_frame", "vehicle_frame"):
+            if not isinstance(getattr(self, key), str) or not getattr(self, key):
+                raise ValueError(f"{key}: must be a non-empty string, got {getattr(self, key)!r}")
+        if self.world_frame == self.vehicle_frame:
+            raise ValueError(f"vehicle_frame: must differ from world_frame (both {self.world_frame!r})")
+        if self.static_topic is not None and self.kind != "transform":
+            raise ValueError(
+                f"static_topic: only transform poses have static transforms (kind is {self.kind!r})"
+            )
+
+
+@dataclass(frozen=True)
 class TopicsConfig:
     cameras: dict[str, str]  # camera name (cross_left, front_wide, cross_right, front_tele) -> image topic
-    pose: str  # ego pose topic (foxglove.PoseInFrame)
+    pose: PoseSpec  # ego pose: topic, kind, world_frame, vehicle_frame, time_source, static_topic
     metadata: str  # name of the MCAP metadata record holding the scenario description
 
 
@@ -106,6 +144,9 @@ class IngestConfig:
     window: WindowConfig
     strict: bool  # fail the stage on the first rejected file instead of skipping it
     workers: int  # processes; 0 = one per CPU core
+    # CSV/parquet: log file name or scenario_id -> family, vehicle (truckvla.logs.scenarios); inside a source
+    # directory, so that dvc reruns ingest when it changes. None: every log carries a scenario record.
+    scenario_table: str | None = None
 
     def __post_init__(self):
         missing = {"car", "targeted", "general", "test"} - set(self.sources)
@@ -219,6 +260,7 @@ class EmbedConfig:
     batch_windows: int  # windows per worker task (16 images each; one backbone forward per window)
     shard_windows: int  # windows per safetensors shard of the cache
     workers: int  # processes, each with one torch thread; 0 = one per CPU core
+    online: bool = False  # run even a cacheable backbone inside training/eval (truckvla.cache.OnlineContext)
 
     def __post_init__(self):
         for name in ("grid", "dim", "input_height", "input_width", "batch_windows", "shard_windows"):
@@ -483,13 +525,30 @@ def params_from_dict(raw: Mapping[str, Any], profile: str | None = None, source:
     for name in profiles:
         if name not in PROFILES:
             raise ParamsError(f"{source}: profiles.{name}: unknown profile (known: {list(PROFILES)})")
-    overrides = profiles.get(active) or {}
     base = {k: v for k, v in raw.items() if k not in ("profile", "profiles")}
+    _check_profiles_list_every_section(profiles, base, source)
+    overrides = profiles.get(active) or {}
     _check_override_keys(overrides, base, f"profiles.{active}", source)
     _check_sweep_matrix(overrides, base, f"profiles.{active}", source)
     merged = _deep_merge(base, overrides)
     merged["profile"] = active
     return _build(Params, merged, "", source)
+
+
+def _check_profiles_list_every_section(profiles: Mapping[str, Any], base: Mapping[str, Any],
+                                       source: str) -> None:
+    """dvc.yaml tracks `profiles.${profile}.<section>` for each section a stage reads, and DVC refuses a
+    params key that does not exist, so every profile names every section (`{}`: no override)."""
+    for name, over in profiles.items():
+        if not isinstance(over, dict):
+            raise ParamsError(f"{source}: profiles.{name}: expected a mapping of section -> overrides")
+        missing = [section for section in base if section not in over]
+        if missing:
+            raise ParamsError(
+                f"{source}: profiles.{name}.{missing[0]}: missing; every profile lists every section "
+                f"(write `{missing[0]}: {{}}` for no override) because dvc.yaml tracks "
+                f"profiles.${{profile}}.<section> per stage"
+            )
 
 
 def _check_sweep_matrix(over: Mapping[str, Any], base: Mapping[str, Any], path: str, source: str) -> None:
@@ -516,6 +575,11 @@ def _check_override_keys(over: Any, base: Any, path: str, source: str) -> None:
     for key, value in over.items():
         if key not in base:
             raise ParamsError(f"{source}: {path}.{key}: unknown key (known: {sorted(base)})")
+        if f"{path}.{key}".endswith("orchestration.retrain.accepted_dir"):
+            raise ParamsError(
+                f"{source}: {path}.{key}: dvc.yaml reads the accepted logs' directory as a stage dep, "
+                "so it cannot vary by profile; set it in the base `orchestration:` section"
+            )
         if f"{path}.{key}".endswith("ingest.sources"):
             raise ParamsError(
                 f"{source}: {path}.{key}: dvc.yaml reads ingest.sources as stage deps, "
