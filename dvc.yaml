@@ -158,6 +158,7 @@ stages:
       - data/models/sft-targeted
       - data/models/sft-general
       - data/models/sft-general-targeted
+      - data/models/sft-targeted-history-only
 
   fvs:
     cmd: python -m stages.fvs
@@ -281,6 +282,7 @@ stages:
       - data/models/sft-targeted
       - data/models/sft-general
       - data/models/sft-general-targeted
+      - data/models/sft-targeted-history-only
       - data/models/far-mlp
       - data/models/far-transformer
       - data/models/fvs-mlp
@@ -311,12 +313,15 @@ stages:
       - stages/tracking.py
       - truckvla/__init__.py
       - truckvla/actions.py
+      - truckvla/backbones
       - truckvla/baselines.py
       - truckvla/config.py
       - truckvla/datasets.py
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
       - truckvla/metrics.py
       - truckvla/steering.py
       - truckvla/training.py

@@ -190,6 +190,7 @@ report:                  # data/report/: tables, the data-sweep figure, consiste
     fvs_vs_sft_fde_pct: 16.5     # ... FDE@6.4s: 3.159 -> 2.638 m
     fvs_vs_far_mlp_ade_pct: 11.4         # FVS vs final-action residual, MLP: 1.1362 -> 1.0065 m
     fvs_vs_far_transformer_ade_pct: 11.0 # ... Transformer: 1.1276 -> 1.0035 m
+    fvs_vs_sft_min_ade_pct: 5.7  # FVS (Transformer) vs Targeted SFT, minADE@6.4s of 16: 0.6968 -> 0.6573 m
     targeted_vs_general_pct:     # lower ADE@6.4s of targeted vs general supervision at matched budgets
       - 19.0
       - 26.0

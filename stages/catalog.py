@@ -13,6 +13,9 @@ that dvc.yaml's outputs are these directories.
   sft-general-targeted  SFT       sft-general -> targeted corpus
   far-mlp/-transformer  steered   final-action residual on the frozen sft-targeted expert
   fvs-mlp/-transformer  steered   Flow Velocity Steering on the frozen sft-targeted expert
+  sft-targeted-blind    ablation  sft-targeted evaluated with its image tokens zeroed (what vision adds)
+  sft-targeted-history-only  ablation  Base -> targeted corpus with the image tokens zeroed in training
+                                     and evaluation (a model that never sees the cameras)
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from typing import Literal
 
 MODELS_DIR = Path("data/models")
 
-Role = Literal["baseline", "sft", "steered"]
+Role = Literal["baseline", "sft", "steered", "ablation"]
 Kind = Literal["ctrv", "expert", "fvs", "far"]
 
 
@@ -39,9 +42,13 @@ class Model:
     corpus: str | None = None  # the training corpus (split manifest name)
     init: str | None = None  # the model it starts from (a catalog name); None: seeded init or untrained
     arch: str | None = None  # steering modules: "mlp" or "transformer"
+    blind: bool = False  # sees only the history span of its context: the image tokens are zeroed
+    weights_of: str | None = None  # an evaluation-only variant of this model's weights (no stage of its own)
 
     @property
     def directory(self) -> Path | None:
+        if self.weights_of is not None:
+            return model(self.weights_of).directory
         return None if self.stage is None else MODELS_DIR / self.name
 
     @property
@@ -67,10 +74,16 @@ FVS_MLP = Model("fvs-mlp", "fvs", "steered", "fvs", "FVS (MLP)", "FVS (MLP)", "t
                 corpus="targeted", init="sft-targeted", arch="mlp")
 FVS_TRANSFORMER = Model("fvs-transformer", "fvs", "steered", "fvs", "FVS (Transformer)", "FVS (Transformer)",
                         "tab:cyan", corpus="targeted", init="sft-targeted", arch="transformer")
+SFT_TARGETED_BLIND = Model("sft-targeted-blind", None, "ablation", "expert",
+                           "Targeted Truck-SFT, images zeroed", "Targeted SFT, no images", "tab:pink",
+                           corpus="targeted", init="sft-targeted", blind=True, weights_of="sft-targeted")
+SFT_HISTORY_ONLY = Model("sft-targeted-history-only", "sft", "ablation", "expert",
+                         "Targeted Truck-SFT, history only (trained blind)", "History-only SFT",
+                         "darkgoldenrod", corpus="targeted", init="base", blind=True)
 
-# Report order: baselines, SFT, steered.
+# Report order: baselines, SFT, steered, ablations.
 CATALOG: tuple[Model, ...] = (CTRV, BASE, SFT_TARGETED, SFT_GENERAL, SFT_GENERAL_TARGETED, FAR_MLP,
-                              FAR_TRANSFORMER, FVS_MLP, FVS_TRANSFORMER)
+                              FAR_TRANSFORMER, FVS_MLP, FVS_TRANSFORMER, SFT_TARGETED_BLIND, SFT_HISTORY_ONLY)
 BY_NAME: dict[str, Model] = {m.name: m for m in CATALOG}
 STEERED_BASE = SFT_TARGETED  # the frozen expert Stage II refines
 

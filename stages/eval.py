@@ -79,7 +79,8 @@ def load_methods(context_dim: int) -> tuple[list[ExpertMethods], dict[str, dict]
         if settings[m.name]["sample_steps"] != base:
             raise StageError(f"{m.directory} was trained on {settings[m.name]['sample_steps']} sampler "
                              f"steps of {m.init}, whose checkpoint samples {base}: re-run {m.hint}")
-    groups = [ExpertMethods(experts[m.name], plain=m.name) for m in EXPERTS if m != STEERED_BASE]
+    groups = [ExpertMethods(experts[m.name], plain=m.name, blind=m.blind)
+              for m in EXPERTS if m != STEERED_BASE]
     groups.append(
         ExpertMethods(
             experts[STEERED_BASE.name],

@@ -32,7 +32,9 @@ from stages.catalog import (
     FVS_MLP,
     FVS_TRANSFORMER,
     SFT_GENERAL,
+    SFT_HISTORY_ONLY,
     SFT_TARGETED,
+    SFT_TARGETED_BLIND,
     model,
 )
 from stages.common import StageError, params, run, write_json
@@ -40,6 +42,7 @@ from stages.report_figures import write_figures
 from stages.tracking import Tracker, git_commit
 from truckvla.config import PaperClaims
 from truckvla.evaluation import consistency
+from truckvla.metrics import ci95
 
 OUT = Path("data/report")
 EVAL = Path("data/eval")
@@ -60,7 +63,7 @@ TABLE2 = [
     ("k1", "lon_ade@6.4s", "Longitudinal ADE@6.4s (m)"),
     ("k1", "heading_err_deg", "Heading error (deg)"),
 ]
-ADE, FDE = "ade@6.4s", "fde@6.4s"
+ADE, FDE, MIN_ADE = "ade@6.4s", "fde@6.4s", "min_ade@6.4s"
 
 
 # -------------------------------------------------------------------------------------------- inputs
@@ -97,6 +100,14 @@ def sweep_curves(members: list[dict]) -> dict[str, list[tuple[int, float, float,
         )
         curves.setdefault(source, []).append((budget, mean, std, len(values)))
     return curves
+
+
+def sweep_draws(members: list[dict]) -> dict[str, dict[int, list[float]]]:
+    """{source: {budget: [test ADE@6.4s of each draw, in draw order]}}."""
+    out: dict[str, dict[int, list[float]]] = {}
+    for m in sorted(members, key=lambda m: (m["source"], m["budget"], m["draw"])):
+        out.setdefault(m["source"], {}).setdefault(m["budget"], []).append(m["test"][ADE]["mean"])
+    return out
 
 
 # -------------------------------------------------------------------------------------------- tables
@@ -169,33 +180,64 @@ PAIR_CLAIMS = [
      SFT_TARGETED, ADE),
     ("FVS (Transformer) vs Targeted SFT: FDE@6.4s reduction (%)", "fvs_vs_sft_fde_pct", FVS_TRANSFORMER,
      SFT_TARGETED, FDE),
+    ("FVS (Transformer) vs Targeted SFT: minADE@6.4s (best of K) reduction (%)", "fvs_vs_sft_min_ade_pct",
+     FVS_TRANSFORMER, SFT_TARGETED, MIN_ADE),
     ("FVS (MLP) vs Targeted SFT: ADE@6.4s reduction (%)", None, FVS_MLP, SFT_TARGETED, ADE),
+    ("FVS (MLP) vs Targeted SFT: minADE@6.4s (best of K) reduction (%)", None, FVS_MLP, SFT_TARGETED,
+     MIN_ADE),
     ("FVS vs final-action residual, MLP: ADE@6.4s reduction (%)", "fvs_vs_far_mlp_ade_pct", FVS_MLP,
      FAR_MLP, ADE),
     ("FVS vs final-action residual, Transformer: ADE@6.4s reduction (%)", "fvs_vs_far_transformer_ade_pct",
      FVS_TRANSFORMER, FAR_TRANSFORMER, ADE),
+    ("Vision: Targeted SFT vs the same model with its image tokens zeroed: ADE@6.4s reduction (%)", None,
+     SFT_TARGETED, SFT_TARGETED_BLIND, ADE),
+    ("Vision: Targeted SFT vs a history-only Targeted SFT (trained blind): ADE@6.4s reduction (%)", None,
+     SFT_TARGETED, SFT_HISTORY_ONLY, ADE),
 ]
 # (compared model, reference model) of the per-scenario consistency table
 CONSISTENCY_PAIRS = [(SFT_TARGETED, BASE), (FVS_MLP, SFT_TARGETED), (FVS_TRANSFORMER, SFT_TARGETED)]
 
 
-def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: PaperClaims) -> list[dict]:
-    """The paper's headline claims, each with this run's value and whether its direction agrees."""
-    k1 = {m: {k: v["mean"] for k, v in cells["k1"].items()} for m, cells in metrics["methods"].items()}
+def seed_values(per_scenario: list[dict], metrics: tuple[str, ...]) -> dict[str, dict[str, list[float]]]:
+    """{method: {metric: [scenario-equal mean of each seed, in seed order]}} from per_scenario rows."""
+    sums: dict[tuple[str, int, str], list[float]] = {}
+    for r in per_scenario:
+        for k in metrics:
+            sums.setdefault((r["method"], r["seed"], k), []).append(r[k])
+    out: dict[str, dict[str, list[float]]] = {}
+    for (method, _seed, k), values in sorted(sums.items()):
+        out.setdefault(method, {}).setdefault(k, []).append(sum(values) / len(values))
+    return out
 
-    def row(claim: str, paper_value: float | str, value: float, note: str = "", agrees: bool | None = None):
+
+def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: PaperClaims,
+           per_seed: dict[str, dict[str, list[float]]],
+           draws: dict[str, dict[int, list[float]]]) -> list[dict]:
+    """The paper's headline claims, each with this run's value (the reduction of the seed means), its 95 %
+    interval (over the per-seed reductions; the sweep's over draws) and whether its direction agrees."""
+    oracle = f"k{metrics['protocol']['candidates']}"
+    means = {m: {k: v["mean"] for k, v in (*cells["k1"].items(), *cells[oracle].items())}
+             for m, cells in metrics["methods"].items()}
+
+    def row(claim: str, paper_value: float | str, value: float, replicates: list[float], note: str = "",
+            agrees: bool | None = None):
         value = round(value, 2)  # a tie at the shown precision is not an improvement
+        _, low, high = ci95(replicates)
         return {
             "claim": claim,
             "paper": paper_value,
             "this_run": value,
+            "ci95": [round(low, 2), round(high, 2)],
+            "replicates": len(replicates),
             "agrees": bool(value > 0) if agrees is None else agrees,
             "note": note,
         }
 
     out = [
         row(claim, getattr(paper, ref_key) if ref_key else "—",
-            reduction(k1[new.name][metric], k1[ref.name][metric]))
+            reduction(means[new.name][metric], means[ref.name][metric]),
+            [reduction(a, b)
+             for a, b in zip(per_seed[new.name][metric], per_seed[ref.name][metric], strict=True)])
         for claim, ref_key, new, ref, metric in PAIR_CLAIMS
     ]
     targeted = {b: m for b, m, *_ in curves.get("targeted", [])}
@@ -203,13 +245,17 @@ def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: Pap
     matched = sorted(set(targeted) & set(general))
     if matched:
         per_budget = {b: reduction(targeted[b], general[b]) for b in matched}
+        paired = [reduction(t, g) for b in matched
+                  for t, g in zip(draws["targeted"][b], draws["general"][b], strict=False)]
         low, high = paper.targeted_vs_general_pct
         out.append(
             row(
                 "Targeted vs general supervision at matched budgets: ADE@6.4s reduction (%, mean)",
                 f"{low:g}–{high:g}",
                 sum(per_budget.values()) / len(per_budget),
-                note="per budget: " + ", ".join(f"{b} scenarios {v:+.1f} %" for b, v in per_budget.items()),
+                paired,
+                note="per budget: " + ", ".join(f"{b} scenarios {v:+.1f} %" for b, v in per_budget.items())
+                + "; interval over draws (draw i of each source paired)",
                 agrees=all(v > 0 for v in per_budget.values()),
             )
         )
@@ -218,7 +264,9 @@ def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: Pap
         row(
             "Targeted SFT vs General SFT on a larger general corpus: ADE@6.4s reduction (%)",
             paper.targeted_vs_large_general_pct,
-            reduction(k1[SFT_TARGETED.name][ADE], k1[SFT_GENERAL.name][ADE]),
+            reduction(means[SFT_TARGETED.name][ADE], means[SFT_GENERAL.name][ADE]),
+            [reduction(a, b)
+             for a, b in zip(per_seed[SFT_TARGETED.name][ADE], per_seed[SFT_GENERAL.name][ADE], strict=True)],
             note=f"the general corpus is {ratio:.1f}x the targeted one here "
             f"(paper: {paper.general_corpus_ratio:g}x)",
         )
@@ -227,10 +275,14 @@ def claims(metrics: dict, curves: dict, corpus_sizes: dict[str, int], paper: Pap
 
 
 def claims_markdown(rows: list[dict]) -> str:
-    md = ["| claim | paper | this run | direction agrees | note |", "|---|---|---|---|---|"]
+    md = ["| claim | paper | this run | 95 % interval | direction agrees | note |",
+          "|---|---|---|---|---|---|"]
     for r in rows:
+        low, high = r["ci95"]
+        interval = "—" if math.isnan(low) else f"[{low:+.2f}, {high:+.2f}] (n = {r['replicates']})"
         md.append(
-            f"| {r['claim']} | {r['paper']} | {r['this_run']:+.2f} | {'yes' if r['agrees'] else 'no'} "
+            f"| {r['claim']} | {r['paper']} | {r['this_run']:+.2f} | {interval} "
+            f"| {'yes' if r['agrees'] else 'no'} "
             f"| {r['note']} |"
         )
     return "\n".join(md) + "\n"
@@ -282,7 +334,9 @@ def main() -> None:
     write_table("table1", *t1)
     write_table("table2", *t2)
     curves = sweep_curves(members)
-    claim_rows = claims(metrics, curves, corpus_sizes, p.report.paper)
+    per_scenario = pq.read_table(EVAL / "per_scenario.parquet").to_pylist()
+    per_seed = seed_values(per_scenario, (ADE, FDE, MIN_ADE))
+    claim_rows = claims(metrics, curves, corpus_sizes, p.report.paper, per_seed, sweep_draws(members))
     write_json(OUT / "claims.json", {"claims": claim_rows})
     cons = scenario_consistency(EVAL / "per_scenario.parquet")
     write_json(OUT / "consistency.json", cons)

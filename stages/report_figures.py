@@ -18,7 +18,7 @@ from safetensors import safe_open  # noqa: E402
 from stages.catalog import BASE, SFT_TARGETED, made_by, of_kind, trajectory_style  # noqa: E402
 
 # A sweep source is drawn in the colour of the full-corpus SFT model trained from Base on it.
-SOURCE_MODEL = {m.corpus: m for m in made_by("sft") if m.init == BASE.name}
+SOURCE_MODEL = {m.corpus: m for m in made_by("sft") if m.init == BASE.name and not m.blind}
 COLORS = {source: m.colour for source, m in SOURCE_MODEL.items()}
 
 

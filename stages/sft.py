@@ -12,11 +12,14 @@ writes data/models/<name>/ (truckvla.expert checkpoint + metrics.json).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from stages.catalog import SFT_TARGETED, made_by, model
 from stages.common import params, run
 from stages.runs import init_from, load_inputs, split_windows, train_model
 from stages.tracking import Tracker
-from truckvla.training import VAL_METRIC
+from truckvla.actions import N_HISTORY
+from truckvla.training import VAL_METRIC, WithoutImages
 
 TRUCK_VAL = SFT_TARGETED.corpus
 STAGE = "sft"
@@ -35,6 +38,8 @@ def main() -> None:
         expert, init_id = init_from(init.directory, p.expert, inputs.cache.dim, hint)
         corpus, name = m.corpus, m.name
         extra = {"truck_val": truck_val} if corpus != TRUCK_VAL else {}
+        # A blind model trains and validates on contexts whose image tokens are zeroed.
+        seen = replace(inputs, cache=WithoutImages(inputs.cache, N_HISTORY)) if m.blind else inputs
         summaries[name] = train_model(
             name,
             stage=STAGE,
@@ -44,7 +49,7 @@ def main() -> None:
             init=init_id,
             train=split_windows(inputs, corpus, "train"),
             val=split_windows(inputs, corpus, "val"),
-            inputs=inputs,
+            inputs=seen,
             tracker=tracker,
             extra_val=extra,
         )

@@ -24,7 +24,7 @@ import stages.sweep
 from stages.catalog import model
 from stages.common import StageError
 from truckvla.config import load_params
-from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
+from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
 EXPERIMENT = "test-eval-stage"
 PARTS = ("data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
@@ -183,13 +183,26 @@ def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeyp
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
     curves = stages.report.sweep_curves(stages.report.read_sweep(root / "data/sweep"))
     sizes = {"targeted": 10, "general": 10}
-    before = {r["claim"]: r for r in stages.report.claims(metrics, curves, sizes, p.report.paper)}
+    rows = pq.read_table(root / "data/eval/per_scenario.parquet").to_pylist()
+    per_seed = stages.report.seed_values(rows, ("ade@6.4s", "fde@6.4s", "min_ade@6.4s"))
+    draws = stages.report.sweep_draws(stages.report.read_sweep(root / "data/sweep"))
+
+    def claims(m):
+        rows = stages.report.claims(m, curves, sizes, p.report.paper, per_seed, draws)
+        return {r["claim"]: r for r in rows}
+
+    before = claims(metrics)
     sft = metrics["methods"]["sft-targeted"]["k1"]["ade@6.4s"]["mean"]
     metrics["methods"]["fvs-transformer"]["k1"]["ade@6.4s"]["mean"] = sft * 1.25  # FVS made worse
-    after = {r["claim"]: r for r in stages.report.claims(metrics, curves, sizes, p.report.paper)}
+    after = claims(metrics)
     key = "FVS (Transformer) vs Targeted SFT: ADE@6.4s reduction (%)"
     assert after[key]["this_run"] == -25.0 and after[key]["agrees"] is False
     assert before[key]["this_run"] != after[key]["this_run"]
+    # the interval is over the per-seed reductions of per_scenario.parquet, recomputed by hand here
+    fvs, ref = per_seed["fvs-transformer"]["ade@6.4s"], per_seed["sft-targeted"]["ade@6.4s"]
+    assert len(fvs) == len(p.eval.seeds) == before[key]["replicates"]
+    low, high = ci95([100 * (b - a) / b for a, b in zip(fvs, ref, strict=True)])[1:]
+    assert before[key]["ci95"] == [round(low, 2), round(high, 2)] and low < high
     unchanged = "Targeted SFT vs Base: ADE@6.4s reduction (%)"
     assert before[unchanged] == after[unchanged]
 
@@ -200,7 +213,8 @@ def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeyp
     (tmp_path / "data/eval/metrics.json").write_text(json.dumps(metrics))
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
     report = (tmp_path / "data/report/report.md").read_text()
-    assert f"| {key} | 13.9 | -25.00 | no |" in report
+    line = next(x for x in report.splitlines() if x.startswith(f"| {key} | 13.9 | -25.00 | ["))
+    assert "| no |" in line
     assert f"| {key} | 13.9 | -25.00 |" not in (root / "data/report/report.md").read_text()
 
 

@@ -176,3 +176,12 @@ def test_shape_errors_name_both_shapes():
         M.window_metrics(torch.zeros(4, T, 2), gt)
     with pytest.raises(ValueError, match=r"\(4, 64, 2\)"):
         M.lateral_longitudinal_ade(gt, gt[..., :2])
+
+
+def test_ci95_is_the_student_t_interval_of_the_mean():
+    mean, low, high = M.ci95([1.0, 2.0, 3.0])  # sd 1, t(0.975, 2) = 4.30265
+    assert mean == 2.0
+    assert math.isclose(high - mean, 4.302653 / math.sqrt(3), rel_tol=1e-5)
+    assert math.isclose(mean - low, high - mean)
+    one = M.ci95([5.0])
+    assert one[0] == 5.0 and math.isnan(one[1]) and math.isnan(one[2])  # one number has no interval

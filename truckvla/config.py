@@ -402,6 +402,7 @@ class PaperClaims:
     fvs_vs_sft_fde_pct: float  # ... FDE@6.4s
     fvs_vs_far_mlp_ade_pct: float  # FVS vs the final-action residual, MLP variants, ADE@6.4s
     fvs_vs_far_transformer_ade_pct: float  # ... Transformer variants
+    fvs_vs_sft_min_ade_pct: float  # FVS (Transformer) vs Targeted SFT, oracle best-of-16 minADE@6.4s
     targeted_vs_general_pct: tuple[float, ...]  # targeted vs general at matched budgets: [low, high]
     targeted_vs_large_general_pct: float  # Targeted SFT vs General SFT trained on a much larger corpus
     general_corpus_ratio: float  # that general corpus over the targeted one, in scenarios

@@ -26,7 +26,7 @@ from truckvla.expert import ActionExpert, ContextMemory
 from truckvla.flow import euler_sample
 from truckvla.metrics import aggregate_windows, mean_std, oracle_metrics, per_scenario_means, window_metrics
 from truckvla.steering import FinalActionResidual, FlowVelocitySteering, SteeringHook, final_state
-from truckvla.training import ContextSource, step_generator
+from truckvla.training import ContextSource, WithoutImages, step_generator
 
 ROLLOUT_ROWS = 64  # rollouts per expert call: ~4k action tokens stay in cache on a CPU (bench/sample.py)
 NOISE_STREAM = 0x7E57  # keeps test noise apart from the training and validation streams
@@ -82,6 +82,7 @@ class ExpertMethods:
     residuals: dict[str, FinalActionResidual] = field(default_factory=dict)
     steered: dict[str, FlowVelocitySteering] = field(default_factory=dict)
     alphas: dict[str, float] = field(default_factory=dict)  # each steered model's own alpha (its config.json)
+    blind: bool = False  # the expert sees only the history span: image tokens zeroed (vision ablation)
 
     def __post_init__(self):
         if set(self.alphas) != set(self.steered):
@@ -111,6 +112,8 @@ class ExpertMethods:
     ) -> dict[str, Tensor]:
         """{method: trajectories [N, G, 64, 3]} for noise [N, G, 64, 2]; each window's G candidates are
         one batch sharing its projected context."""
+        if self.blind:
+            contexts = WithoutImages(contexts, N_HISTORY)
         modules = [self.expert, *self.residuals.values(), *self.steered.values()]
         for m in modules:
             m.eval()

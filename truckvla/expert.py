@@ -185,9 +185,11 @@ class ActionExpert(nn.Module):
         self.out_proj = nn.Linear(d, ACTION_DIM)
         # Ego features: the 16 decoded history poses (x, y, yaw, speed, scaled) and the prior curvature.
         self.ego_proj = (
-            nn.Sequential(nn.Linear(N_HISTORY * 4 + 1, d), nn.SiLU(), nn.Linear(d, d)) if cfg.ego_input else None
+            nn.Sequential(nn.Linear(N_HISTORY * 4 + 1, d), nn.SiLU(), nn.Linear(d, d))
+            if cfg.ego_input
+            else None
         )
-        # Per-waypoint noise scale of the flow space (FLOW SPACE below); fitted ones are saved with the model.
+        # Per-waypoint noise scale of the flow space (FLOW SPACE above); a fitted one is saved with the model.
         fitted = cfg.flow_scale == "fitted"
         self.register_buffer("flow_scale", torch.ones(horizon, ACTION_DIM), persistent=fitted)
 

@@ -9,7 +9,8 @@ Conventions (DESIGN.md section 6, the paper's Eq. for L_SFT)
 * training flow time ``tau = 0.999 (1 - u)`` with ``u ~ Beta(1.5, 1)`` (``"beta"``, the default: more
   weight on the noisy end) or ``u ~ U(0, 1)`` (``"uniform"``). Beta(1.5, 1) has CDF ``u^1.5``, so it
   is drawn exactly by inversion from a seeded uniform (``torch.Generator`` friendly);
-* sampling: ``x_0 = expert.source(noise)`` from the given noise, ``K`` Euler steps on the even grid ``tau_k = k / K``:
+* sampling: ``x_0 = expert.source(noise)`` from the given noise, ``K`` Euler steps on the even grid
+  ``tau_k = k / K``:
   ``x_{k+1} = x_k + dtau_k (v_k + dv_k)``, ``v_k = v_phi(x_k, tau_k, z)``, where ``dv_k`` is the
   optional ``correction(x_k, v_k, h_k, tau_k, k)`` hook (0 without one). FVS passes a hook that
   returns ``alpha * A(x_k, v_k, h_k, tau_k, k)``.

@@ -256,3 +256,16 @@ def mean_std(values: Tensor | Sequence[float]) -> tuple[float, float]:
     mean = float(v.mean())
     std = float(v.std(correction=1)) if v.numel() > 1 else math.nan
     return mean, std
+
+
+def ci95(values: Sequence[float]) -> tuple[float, float, float]:
+    """(mean, low, high): the two-sided 95 % Student-t interval of the mean of replicated values (seeds,
+    draws). Fewer than two values give NaN bounds: one number has no interval."""
+    from scipy.stats import t
+
+    mean, std = mean_std(values)
+    n = len(values)
+    if n < 2:
+        return mean, math.nan, math.nan
+    half = float(t.ppf(0.975, n - 1)) * std / math.sqrt(n)
+    return mean, mean - half, mean + half
