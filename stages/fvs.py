@@ -31,9 +31,9 @@ from stages.runs import METRICS_FILE, init_from, load_inputs, peak_rss_mb, split
 from stages.tracking import Tracker, git_commit
 from truckvla.config import FVSConfig, Params
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
-from truckvla.steer_training import eta_reference, freeze, preload, train_steering, validate_steering
+from truckvla.steer_training import eta_reference, freeze, train_steering, validate_steering
 from truckvla.steering import ARCHS, SteeringSpec, build_steering, n_trainable, steering_specs
-from truckvla.training import VAL_METRIC, NonFiniteLossError, torch_threads
+from truckvla.training import VAL_METRIC, NonFiniteLossError, Preloaded, torch_threads
 
 STAGE = "fvs"
 SFT = STEERED_BASE.directory
@@ -93,7 +93,7 @@ def _main(p: Params, cfg: FVSConfig) -> dict[str, dict]:
     expert, init_id = load_frozen_sft(p, inputs.cache.dim)
     train = split_windows(inputs, CORPUS, "train")
     val = split_windows(inputs, CORPUS, "val").spread(cfg.train.val_max_windows)
-    contexts = preload(inputs.cache, list(train.window_ids) + list(val.window_ids))
+    contexts = Preloaded(inputs.cache, list(train.window_ids) + list(val.window_ids))
 
     t0 = time.perf_counter()
     sft_val = validate_steering(expert, None, val, contexts, cfg.train.val_seed, cfg.train.val_samples)

@@ -27,14 +27,13 @@ noise, the objective and the steered ADE@6.4s: a noise-free view of whether trai
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import FVSConfig
@@ -62,14 +61,17 @@ from truckvla.steering import (
 from truckvla.training import (
     VAL_BATCH,
     VAL_METRIC,
+    BestState,
     ContextSource,
     NonFiniteLossError,
-    TensorContexts,
+    Preloaded,
     _optimizer,
     _val_noise,
+    apply_lr,
     batch_indices,
-    lr_factor,
+    optimizer_step,
     step_generator,
+    torch_threads,
 )
 
 Module = FlowVelocitySteering | FinalActionResidual
@@ -77,7 +79,7 @@ MetricSink = Callable[[dict[str, float], int], None]
 PROBE_WINDOWS = 64
 _PROBE_PURPOSE, _STATS_PURPOSE = 11, 12
 
-__all__ = ["SteerResult", "freeze", "frozen_errors", "preload", "steer_loss", "train_steering",
+__all__ = ["SteerResult", "freeze", "frozen_errors", "steer_loss", "train_steering",
            "validate_steering", "eta_reference"]
 
 
@@ -102,15 +104,6 @@ def freeze(expert: ActionExpert) -> ActionExpert:
     for p in expert.parameters():
         p.requires_grad_(False)
     return expert.eval()
-
-
-def preload(source: ContextSource, window_ids: list[str] | tuple[str, ...],
-            chunk: int = 512) -> TensorContexts:
-    """The contexts of these windows read once into memory."""
-    ids = list(window_ids)
-    parts = [source.get(ids[i:i + chunk]).float() for i in range(0, len(ids), chunk)]
-    tokens = torch.cat(parts) if parts else torch.zeros(0, source.n_tokens, source.dim)
-    return TensorContexts(ids, tokens)
 
 
 def _weights(cfg: FVSConfig) -> ImitationWeights:
@@ -230,7 +223,7 @@ def steer_loss(expert: ActionExpert, module: Module, memory: ContextMemory, nois
 class _Probe:
     """A fixed batch (windows spread over the training scenarios, fixed noise) to track the objective."""
 
-    def __init__(self, expert: ActionExpert, train: WindowSet, contexts: TensorContexts, seed: int):
+    def __init__(self, expert: ActionExpert, train: WindowSet, contexts: ContextSource, seed: int):
         self.windows = train.spread(PROBE_WINDOWS)
         self.ctx = contexts.get(list(self.windows.window_ids))
         gen = step_generator(seed, 0, _PROBE_PURPOSE)
@@ -266,14 +259,9 @@ def train_steering(module: Module, expert: ActionExpert, train: WindowSet, val: 
     """
     if len(train) == 0:
         raise ValueError("the training set is empty")
-    tc = cfg.train
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(tc.threads or os.cpu_count() or 1)
-    try:
+    with torch_threads(cfg.train.threads):
         return _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_val, meta or {},
                       log, progress, desc)
-    finally:
-        torch.set_num_threads(threads_before)
 
 
 def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_val, meta, log, progress,
@@ -283,7 +271,7 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
     t_call = time.perf_counter()
     tc = cfg.train
     freeze(expert)
-    train_ctx, val_ctx = preload(contexts, train.window_ids), preload(contexts, val.window_ids)
+    train_ctx, val_ctx = Preloaded(contexts, train.window_ids), Preloaded(contexts, val.window_ids)
     probe = _Probe(expert, train, train_ctx, tc.seed)
     opt = _optimizer(module, tc)  # the shared AdamW setup (duck-typed: lr, weight_decay)
 
@@ -297,9 +285,8 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
         return {"step": step, **metrics}
 
     history = [evaluate(0, init_val)]
-    best_step, best_val = 0, history[0]
-    best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
-    result = SteerResult(0, best_val, best_val, history)
+    best = BestState(module, 0, history[0])
+    result = SteerResult(0, best.metrics, best.metrics, history)
     module.train()
     bar = tqdm(total=tc.steps, desc=desc, unit="step", disable=not progress, leave=False, dynamic_ncols=True)
     try:
@@ -307,49 +294,37 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
             t0 = time.perf_counter()
             rows = batch_indices(step, len(train), tc.batch_size, tc.seed)
             noise = torch.randn(len(rows), expert.horizon, 2, generator=step_generator(tc.seed, step))
-            factor = lr_factor(step, tc)
-            for group in opt.param_groups:
-                group["lr"] = tc.lr * factor
+            lr = apply_lr(opt, tc, step)
             with torch.no_grad():
-                memory = expert.encode_context(train_ctx.get([train.window_ids[i] for i in rows.tolist()]))
+                memory = expert.encode_context(train_ctx[rows])
             loss, terms = steer_loss(expert, module, memory, noise, train.actions[rows], train.v0[rows],
                                      train.future[rows], cfg, reference)
-            bad = None if torch.isfinite(loss) else "loss"
-            if bad is None:
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                max_norm = tc.grad_clip if tc.grad_clip > 0 else math.inf
-                grad_norm = nn.utils.clip_grad_norm_(module.parameters(), max_norm)
-                if not torch.isfinite(grad_norm):
-                    bad = "gradient norm"
+            bad, grad_norm = optimizer_step(opt, list(module.parameters()), loss, tc.grad_clip)
             if bad is not None:
                 raise NonFiniteLossError(step, [train.window_ids[i] for i in rows.tolist()], bad, None)
-            opt.step()
             result.train_s += time.perf_counter() - t0
             done = step + 1
             result.losses.append(float(loss.detach()))
             scalars = {k: float(v.detach()) for k, v in terms.items() if v.dim() == 0}
             result.terms.append(scalars)
             if log:
-                log({"train/loss": result.losses[-1], "train/lr": tc.lr * factor,
+                log({"train/loss": result.losses[-1], "train/lr": lr,
                      "train/grad_norm": float(grad_norm),
                      **{f"train/{k}": v for k, v in scalars.items()}}, done)
             if done % tc.val_every == 0 or done == tc.steps:
                 history.append(evaluate(done))
-                if history[-1][VAL_METRIC] < best_val[VAL_METRIC]:
-                    best_step, best_val = done, history[-1]
-                    best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+                best.offer(module, done, history[-1])
                 bar.set_postfix(loss=f"{result.losses[-1]:.3f}", val_ade=f"{history[-1][VAL_METRIC]:.3f}")
             bar.update(1)
     finally:
         bar.close()
-    module.load_state_dict(best_state)
+    module.load_state_dict(best.state)
     module.eval()
-    result.best_step, result.best_val, result.final_val = best_step, best_val, history[-1]
+    result.best_step, result.best_val, result.final_val = best.step, best.metrics, history[-1]
     if out_dir is not None:
-        config = {"fvs": asdict(cfg), "best_step": best_step, "best_val": best_val, "final_val": history[-1],
-                  "eta_reference": reference, "n_train_windows": len(train), "n_val_windows": len(val),
-                  **meta}
+        config = {"fvs": asdict(cfg), "best_step": best.step, "best_val": best.metrics,
+                  "final_val": history[-1], "eta_reference": reference, "n_train_windows": len(train),
+                  "n_val_windows": len(val), **meta}
         result.checkpoint = save_steering(out_dir, module, config)
     result.wall_s = time.perf_counter() - t_call
     return result

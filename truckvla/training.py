@@ -61,6 +61,10 @@ __all__ = [
     "ContextSource",
     "NonFiniteLossError",
     "TensorContexts",
+    "BestState",
+    "Preloaded",
+    "apply_lr",
+    "optimizer_step",
     "TrainResult",
     "WithoutImages",
     "lr_factor",
@@ -222,11 +226,14 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> Tensor:
     return _BatchStream(n, batch_size, seed)(step)
 
 
-class _Contexts:
-    """The contexts of one window set: preloaded into one tensor when small enough."""
+class Preloaded:
+    """The contexts of one window set, read once into one tensor when they fit PRELOAD_MAX_BYTES (else
+    read per batch from the source): by position (``ctx[rows]``) or by window id (``ctx.get(ids)``, so
+    it is a ContextSource too). Every training loop (experts, FVS, residuals) reads contexts through it."""
 
     def __init__(self, source: ContextSource, window_ids: Sequence[str], chunk: int = 512):
         self.source, self.window_ids = source, list(window_ids)
+        self._row = {w: i for i, w in enumerate(self.window_ids)}
         nbytes = len(self.window_ids) * source.n_tokens * source.dim * 4
         self.tokens: Tensor | None = None
         if nbytes <= PRELOAD_MAX_BYTES:
@@ -235,10 +242,78 @@ class _Contexts:
             ]
             self.tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
 
+    @property
+    def n_tokens(self) -> int:
+        return self.source.n_tokens
+
+    @property
+    def dim(self) -> int:
+        return self.source.dim
+
+    def __contains__(self, window_id: str) -> bool:
+        return window_id in self._row
+
     def __getitem__(self, rows: Tensor) -> Tensor:
         if self.tokens is not None:
             return self.tokens[rows]
         return self.source.get([self.window_ids[i] for i in rows.tolist()]).float()
+
+    def get(self, window_ids: Sequence[str]) -> Tensor:
+        try:
+            rows = torch.tensor([self._row[w] for w in window_ids], dtype=torch.long)
+        except KeyError as e:
+            raise KeyError(f"window {e.args[0]} was not preloaded") from None
+        return self[rows]
+
+
+# ------------------------------------------------------------------------------------------ the step
+
+
+def apply_lr(opt: torch.optim.Optimizer, cfg: TrainConfig, step: int) -> float:
+    """Set the learning rate of (0-based) `step` (warm-up + cosine, :func:`lr_factor`); returns it."""
+    lr = cfg.lr * lr_factor(step, cfg)
+    for group in opt.param_groups:
+        group["lr"] = lr
+    return lr
+
+
+def optimizer_step(
+    opt: torch.optim.Optimizer, parameters: Sequence[Tensor], loss: Tensor, grad_clip: float
+) -> tuple[str | None, Tensor | None]:
+    """Backpropagate `loss`, clip the global gradient norm to `grad_clip` (0: no clipping) and step.
+    Returns (None, grad norm), or (what was non-finite, ...) without stepping: the caller stops the run
+    with NonFiniteLossError, its weights still those before this step."""
+    if not torch.isfinite(loss):
+        return "loss", None
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, grad_clip if grad_clip > 0 else math.inf)
+    if not torch.isfinite(grad_norm):
+        return "gradient norm", grad_norm
+    opt.step()
+    return None, grad_norm
+
+
+class BestState:
+    """Checkpoint selection: the weights of the lowest validation ADE@6.4s so far (ties: the earlier)."""
+
+    def __init__(self, module: torch.nn.Module, step: int, metrics: dict[str, float]):
+        self.step, self.metrics = step, metrics
+        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+    @classmethod
+    def restore(cls, step: int, metrics: dict[str, float], state: dict[str, Tensor]) -> BestState:
+        best = cls.__new__(cls)
+        best.step, best.metrics, best.state = step, metrics, state
+        return best
+
+    def offer(self, module: torch.nn.Module, step: int, metrics: dict[str, float]) -> bool:
+        """Keep `module`'s weights if `metrics` is the new best; returns whether it was."""
+        if metrics[VAL_METRIC] >= self.metrics[VAL_METRIC]:
+            return False
+        self.step, self.metrics = step, metrics
+        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+        return True
 
 
 # ------------------------------------------------------------------------------------------ validation
@@ -252,7 +327,7 @@ def _val_noise(n: int, samples: int, horizon: int, seed: int) -> Tensor:
 def validate(
     expert: ActionExpert,
     windows: WindowSet,
-    contexts: ContextSource | _Contexts,
+    contexts: ContextSource | Preloaded,
     seed: int,
     samples: int = 1,
     steps: int | None = None,
@@ -263,7 +338,7 @@ def validate(
     Deterministic for a given expert, window set, seed and sample count."""
     if len(windows) == 0:
         raise ValueError("validation set is empty")
-    ctx = contexts if isinstance(contexts, _Contexts) else _Contexts(contexts, windows.window_ids)
+    ctx = contexts if isinstance(contexts, Preloaded) else Preloaded(contexts, windows.window_ids)
     was_training = expert.training
     expert.eval()
     noise = _val_noise(len(windows), samples, expert.horizon, seed)
@@ -476,8 +551,8 @@ def _train(
     init_fp = state_fingerprint(expert.state_dict())
     fingerprint = _fingerprint(expert, cfg, train, val, f"{init}:{init_fp}", fingerprint_extra)
     opt = _optimizer(expert, cfg)
-    train_ctx = _Contexts(contexts, train.window_ids)
-    val_ctx = _Contexts(contexts, val.window_ids)
+    train_ctx = Preloaded(contexts, train.window_ids)
+    val_ctx = Preloaded(contexts, val.window_ids)
     stream = _BatchStream(len(train), cfg.batch_size, cfg.seed)
 
     resumed = _load_last(work_dir, expert, opt, fingerprint)
@@ -487,7 +562,7 @@ def _train(
         if cfg.ema_decay > 0:
             ema = _EMA(expert, cfg.ema_decay, ema_state)
         start, losses, history = state["step"], state["losses"], state["history"]
-        best_step, best_val = state["best_step"], state["best_val"]
+        best = BestState.restore(state["best_step"], state["best_val"], best_state)
         print(f"{desc}: resuming from {work_dir / LAST}.safetensors at step {start}/{cfg.steps}")
     else:
         start, losses, history = 0, [], []
@@ -495,8 +570,7 @@ def _train(
             ema = _EMA(expert, cfg.ema_decay)
         first = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
         history.append({"step": 0, **first})
-        best_step, best_val = 0, first
-        best_state = {k: v.detach().clone() for k, v in expert.state_dict().items()}
+        best = BestState(expert, 0, first)
         if log:
             log({f"val/{k}": v for k, v in first.items()}, 0)
 
@@ -507,8 +581,8 @@ def _train(
             "step": step,
             "losses": losses,
             "history": history,
-            "best_step": best_step,
-            "best_val": best_val,
+            "best_step": best.step,
+            "best_val": best.metrics,
         }
 
     end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
@@ -529,25 +603,15 @@ def _train(
             t0 = time.perf_counter()
             rows = stream(step)
             gen = step_generator(cfg.seed, step)
-            factor = lr_factor(step, cfg)
-            for group in opt.param_groups:
-                group["lr"] = cfg.lr * factor
+            lr = apply_lr(opt, cfg, step)
             loss = cfm_loss(
                 expert, train.actions[rows], train_ctx[rows], generator=gen, schedule=cfg.tau_schedule
             )
-            bad = None if torch.isfinite(loss) else "loss"
-            if bad is None:
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                max_norm = cfg.grad_clip if cfg.grad_clip > 0 else math.inf
-                grad_norm = torch.nn.utils.clip_grad_norm_(expert.parameters(), max_norm)
-                if not torch.isfinite(grad_norm):
-                    bad = "gradient norm"
+            bad, grad_norm = optimizer_step(opt, list(expert.parameters()), loss, cfg.grad_clip)
             if bad is not None:
                 ids = [train.window_ids[i] for i in rows.tolist()]
-                kept = _save_last(work_dir, expert, opt, best_state, snapshot(step), ema and ema.state)
+                kept = _save_last(work_dir, expert, opt, best.state, snapshot(step), ema and ema.state)
                 raise NonFiniteLossError(step, ids, bad, kept)
-            opt.step()
             if ema is not None:
                 ema.update(step)
             train_s += time.perf_counter() - t0
@@ -557,7 +621,7 @@ def _train(
                 log(
                     {
                         "train/fm_loss": losses[-1],
-                        "train/lr": cfg.lr * factor,
+                        "train/lr": lr,
                         "train/grad_norm": float(grad_norm),
                     },
                     done,
@@ -569,23 +633,21 @@ def _train(
                 history.append({"step": done, **current})
                 if log:
                     log({f"val/{k}": v for k, v in current.items()}, done)
-                if current[VAL_METRIC] < best_val[VAL_METRIC]:
-                    best_step, best_val = done, current
-                    best_state = {k: v.detach().clone() for k, v in expert.state_dict().items()}
+                best.offer(expert, done, current)
                 if ema is not None:
                     ema.swap()
                 bar.set_postfix(loss=f"{losses[-1]:.3f}", val_ade=f"{current[VAL_METRIC]:.2f}")
             elif done % 10 == 0:
                 bar.set_postfix(loss=f"{losses[-1]:.3f}", val_ade=f"{history[-1][VAL_METRIC]:.2f}")
             if done % cfg.checkpoint_every == 0 or done == end:
-                _save_last(work_dir, expert, opt, best_state, snapshot(done), ema and ema.state)
+                _save_last(work_dir, expert, opt, best.state, snapshot(done), ema and ema.state)
             bar.update(1)
     finally:
         bar.close()
 
     result = TrainResult(
-        best_step,
-        best_val,
+        best.step,
+        best.metrics,
         history[-1],
         history,
         losses,
@@ -595,13 +657,13 @@ def _train(
     if end < cfg.steps:  # interrupted on purpose (stop_after): resumable, nothing final written
         result.wall_s = time.perf_counter() - t_call
         return result
-    expert.load_state_dict(best_state)
+    expert.load_state_dict(best.state)
     config = {
         "train": asdict(cfg),
         "init": init,
         "init_fingerprint": init_fp,
-        "best_step": best_step,
-        "best_val": best_val,
+        "best_step": best.step,
+        "best_val": best.metrics,
         "final_val": history[-1],
         "n_train_windows": len(train),
         "n_val_windows": len(val),
