@@ -106,10 +106,11 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
     min_lr_ratio: 0.05
     grad_clip: 1.0
     tau_schedule: beta
-    val_every: 400
-    val_max_windows: 100
+    val_every: 250
+    val_max_windows: 0   # every car val window: selection on 100 was noise (docs/experiments.md)
     val_samples: 1
-    checkpoint_every: 200
+    checkpoint_every: 250
+    ema_decay: 0.995     # validate and keep an exponential moving average of the weights
     seed: 1
     val_seed: 12345
     threads: 1           # robust on a shared 2-core machine (see README "Stage I"); 0 = every core
@@ -124,10 +125,11 @@ sft:                     # Targeted / General / General->Targeted truck SFT, all
     min_lr_ratio: 0.05
     grad_clip: 1.0
     tau_schedule: beta
-    val_every: 75
-    val_max_windows: 100
-    val_samples: 1
-    checkpoint_every: 75
+    val_every: 50
+    val_max_windows: 0
+    val_samples: 2
+    checkpoint_every: 50
+    ema_decay: 0.98
     seed: 2
     val_seed: 12345
     threads: 1           # also the sweep's: two 1-thread members in parallel use both cores best

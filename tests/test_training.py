@@ -260,3 +260,17 @@ def test_an_exponential_moving_average_is_what_gets_validated_and_kept(task, tmp
     assert r_ema.losses == r_plain.losses  # the same optimization; only what is evaluated differs
     assert r_ema.history[0] == r_plain.history[0] and r_ema.history[1:] != r_plain.history[1:]
     assert validate(averaged, val, contexts, cfg.val_seed) == r_ema.best_val
+
+
+def test_without_images_zeroes_every_token_but_the_history_span():
+    from truckvla.training import Preloaded, WithoutImages
+
+    windows, contexts = synthetic(8)
+    blind = WithoutImages(contexts, 2)
+    ids = list(windows.window_ids[:3])
+    z, full = blind.get(ids), contexts.get(ids)
+    assert torch.equal(z[:, -2:], full[:, -2:]) and not z[:, :-2].any()
+    assert full[:, :-2].any()  # the source is untouched
+    assert torch.equal(Preloaded(blind, ids).get(ids[::-1]), z.flip(0))
+    with pytest.raises(ValueError, match="does not fit"):
+        WithoutImages(contexts, 6)
