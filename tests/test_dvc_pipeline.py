@@ -137,7 +137,9 @@ def test_editing_one_profile_key_stales_exactly_the_stages_that_read_it(smoke_re
         assert node.get(last) != value, key
         node[last] = value
         (copy / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
-        assert stale_stages(copy) == readers, key
+        stale = stale_stages(copy)
+        assert stale == readers, (f"editing {key} stales {sorted(stale)}; exactly its readers "
+                                  f"{sorted(readers)} should be: check their params in dvc.yaml")
     (copy / "params.yaml").write_text(original)
     assert stale_stages(copy) == set()
 

@@ -284,5 +284,5 @@ def test_the_dvc_stage_tracks_the_backbone_and_persists_the_cache():
     assert stage["cmd"] == "python -m stages.embed"
     deps = set(stage["deps"])
     assert {"data/windows", "truckvla/backbones", "stages/embed.py", "truckvla/cache.py"} <= deps
-    assert {"embed", "profile", "profiles.${profile}"} <= set(stage["params"])
+    assert {"embed", "profile", "profiles.${profile}.embed"} <= set(stage["params"])
     assert stage["outs"] == [{"data/cache": {"persist": True}}]

@@ -48,7 +48,7 @@ def run_stage(root, mp, mlflow_store, main, argv=("stage",)) -> str:
 def copy(src, dst):
     for part in PARTS:
         (shutil.copytree if (src / part).is_dir() else shutil.copy)(src / part, dst / part)
-    set_smoke(dst, "eval", workers=1)
+    set_smoke(dst, "eval", workers=1, seeds=[0, 1], candidates=4)  # both paths alike, and quicker
 
 
 def read(root, path):
