@@ -517,6 +517,10 @@ def params_from_dict(raw: Mapping[str, Any], profile: str | None = None, source:
         if name not in PROFILES:
             raise ParamsError(f"{source}: profiles.{name}: unknown profile (known: {list(PROFILES)})")
     base = {k: v for k, v in raw.items() if k not in ("profile", "profiles")}
+    hints = typing.get_type_hints(Params)
+    for name in (f.name for f in dataclasses.fields(Params) if f.name != "profile"):
+        if name not in base:  # before the profiles' overrides of it are checked
+            raise ParamsError(f"{source}: {name}: missing (expected {_type_name(hints[name])})")
     _check_profiles_list_every_section(profiles, base, source)
     overrides = profiles.get(active) or {}
     _check_override_keys(overrides, base, f"profiles.{active}", source)
