@@ -89,12 +89,14 @@ def _links_found(rows) -> str:
 
 def _pose_links(path, spec: PoseSpec, schema: str, rows: list[Transform], warnings: list[str]) -> list[_Link]:
     """pose / odometry: every message must be the vehicle frame in the world frame."""
-    empty = sum(1 for r in rows if not r.parent)
-    if empty:
-        warnings.append(
-            f"{spec.topic}: {empty} of {len(rows)} pose messages have an empty frame_id; "
-            f"read as the world frame {spec.world_frame!r}"
-        )
+    unset = {"frame_id": (sum(1 for r in rows if not r.parent), spec.world_frame)}
+    if spec.kind == "odometry":  # a pose-kind message has no child frame: it is the vehicle's pose
+        unset["child frame"] = (sum(1 for r in rows if not r.child), spec.vehicle_frame)
+    for what, (n, frame) in unset.items():
+        if n:
+            warnings.append(
+                f"{spec.topic}: {n} of {len(rows)} pose messages have an empty {what}; read as {frame!r}"
+            )
     rows = [
         r._replace(parent=r.parent or spec.world_frame, child=r.child or spec.vehicle_frame) for r in rows
     ]
