@@ -69,7 +69,9 @@ def stage_graph(root: str | Path) -> StageGraph:
         position = {_address(s): i for i, s in enumerate(stages)}
         upstream = {}
         for s in stages:
-            deps = [_address(d) for d in graph.successors(s) if _address(d) in position]
+            # .dvc files (data/retrain.dvc, the accepted logs) are data, not steps of the flow
+            deps = [_address(d) for d in graph.successors(s)
+                    if isinstance(d, PipelineStage) and _address(d) in position]
             upstream[_address(s)] = tuple(sorted(deps, key=position.__getitem__))
     forward = nx.DiGraph()
     forward.add_nodes_from(position)
