@@ -93,7 +93,8 @@ def main() -> None:
     t0 = time.perf_counter()
     out_dir = Path("/tmp/exp/models") / a.name
     run = Tracker(p.profile, experiment=EXPERIMENT).start_run(
-        a.name, params=flatten({"corpus": a.corpus, "init": a.init, "expert": asdict(ecfg), "train": asdict(tcfg)}),
+        a.name,
+        params=flatten({"corpus": a.corpus, "init": a.init, "expert": asdict(ecfg), "train": asdict(tcfg)}),
         tags={"experiment": "issue-12"})
     res = train_expert(expert, train, val, inputs.cache, tcfg, out_dir, work_dir=out_dir / "ck",
                        init=init, progress=False, desc=a.name, log=run)
@@ -109,13 +110,15 @@ def main() -> None:
     out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)
                                 for g in TEMPS}
     run.log_metrics({"selected/val_ade_6.4s": res.best_val["ade@6.4s"], "selected/step": res.best_step,
-                     "ctrv/val_ade_6.4s": out["ctrv_val"], "truck_val/ade_6.4s": truck_val["ade@6.4s"]}, tcfg.steps)
+                     "ctrv/val_ade_6.4s": out["ctrv_val"], "truck_val/ade_6.4s": truck_val["ade@6.4s"]},
+                    tcfg.steps)
     run.end("FINISHED")
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"{a.name}.json").write_text(json.dumps(out, indent=1) + "\n")
     curve = " ".join(f"{h['step']}:{h['ade@6.4s']:.2f}" for h in res.history)
     print(f"{a.name}: best {res.best_val['ade@6.4s']:.3f} @ {res.best_step} (CTRV {out['ctrv_val']:.3f}); "
-          f"truck val {truck_val['ade@6.4s']:.3f} (CTRV {out['ctrv_truck_val']:.3f}); {out['wall_s']} s; {curve}")
+          f"truck val {truck_val['ade@6.4s']:.3f} (CTRV {out['ctrv_truck_val']:.3f}); {out['wall_s']} s; "
+          f"{curve}")
     print("  temperature (val):", out["temperature"])
     print("  temperature (truck val):", out["temperature_truck"])
 

@@ -23,8 +23,8 @@ def rows(prefixes: list[str]) -> list[dict]:
 
 
 def table(results: list[dict]) -> str:
-    md = ["| run | corpus | steps | selected val ADE (m) | CTRV (m) | vs CTRV | selected step | targeted val (m) "
-          "| curve (step: val ADE) |", "|---|---|---|---|---|---|---|---|---|"]
+    md = ["| run | corpus | steps | selected val ADE (m) | CTRV (m) | vs CTRV | selected step "
+          "| targeted val (m) | curve (step: val ADE) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         val, ctrv = r["best_val"]["ade@6.4s"], r["ctrv_val"]
         curve = ", ".join(f"{h['step']}: {h['ade@6.4s']:.2f}" for h in r["history"])
