@@ -121,14 +121,10 @@ class TensorContexts:
         return self._tokens[rows]
 
 
-class WithoutImages:
-    """A ContextSource with every token but the history span (the last `history` tokens) zeroed: the
-    vision ablation (evaluate a model blind) and the history-only models (train one blind)."""
+class _View:
+    """A ContextSource over another one (`source`): the same token count and width."""
 
-    def __init__(self, source: ContextSource, history: int):
-        if not 0 < history < source.n_tokens:
-            raise ValueError(f"history span of {history} tokens does not fit a context of {source.n_tokens}")
-        self.source, self.history = source, history
+    source: ContextSource
 
     @property
     def n_tokens(self) -> int:
@@ -137,6 +133,16 @@ class WithoutImages:
     @property
     def dim(self) -> int:
         return self.source.dim
+
+
+class WithoutImages(_View):
+    """A ContextSource with every token but the history span (the last `history` tokens) zeroed: the
+    vision ablation (evaluate a model blind) and the history-only models (train one blind)."""
+
+    def __init__(self, source: ContextSource, history: int):
+        if not 0 < history < source.n_tokens:
+            raise ValueError(f"history span of {history} tokens does not fit a context of {source.n_tokens}")
+        self.source, self.history = source, history
 
     def __contains__(self, window_id: str) -> bool:
         return window_id in self.source
@@ -226,7 +232,7 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> Tensor:
     return _BatchStream(n, batch_size, seed)(step)
 
 
-class Preloaded:
+class Preloaded(_View):
     """The contexts of one window set, read once into one tensor when they fit PRELOAD_MAX_BYTES (else
     read per batch from the source): by position (``ctx[rows]``) or by window id (``ctx.get(ids)``, so
     it is a ContextSource too). Every training loop (experts, FVS, residuals) reads contexts through it."""
@@ -241,14 +247,6 @@ class Preloaded:
                 source.get(self.window_ids[i : i + chunk]) for i in range(0, len(self.window_ids), chunk)
             ]
             self.tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
-
-    @property
-    def n_tokens(self) -> int:
-        return self.source.n_tokens
-
-    @property
-    def dim(self) -> int:
-        return self.source.dim
 
     def __contains__(self, window_id: str) -> bool:
         return window_id in self._row
