@@ -91,7 +91,7 @@ expert:                  # the flow-matching action expert (sized by bench/train
   ffn_mult: 4
   n_fourier: 8
   sample_steps: 10       # Euler steps K over flow time [0, 1]
-  prior: ctrv            # noise centred on the history's constant-turn-rate plan (none: N(0, I))
+  prior: turn_rate       # noise centred on the history's constant-turn-rate plan (none: N(0, I))
   flow_scale: fitted     # per-waypoint noise scale = std of (x* - prior) on the Base corpus (unit: 1)
   ego_input: true        # history poses feed every action token directly, not only via attention
 

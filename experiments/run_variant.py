@@ -1,7 +1,7 @@
 """One training run of an expert variant on the default workspace (issue 12's experiments).
 
     python experiments/run_variant.py NAME --corpus car --steps 1000 [--init data/...] \
-        [--set prior=ctrv flow_scale=fitted ego_input=true] [--train ema_decay=0.999 lr=1e-3]
+        [--set prior=turn_rate flow_scale=fitted ego_input=true] [--train ema_decay=0.999 lr=1e-3]
 
 Writes experiments/results/NAME.json: the validation curve, the selected step, CTRV on the same
 windows; also on the targeted val split for Base-like runs.
@@ -32,7 +32,7 @@ def _kv(items):
     out = {}
     for item in items or []:
         k, v = item.split("=", 1)
-        out[k] = json.loads(v) if v[:1] in "0123456789-[{tf" and v not in ("ctrv", "fitted") else v
+        out[k] = json.loads(v) if v[:1] in "0123456789-[{tf" and v not in ("turn_rate", "fitted") else v
     return out
 
 

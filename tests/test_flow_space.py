@@ -12,13 +12,13 @@ import torch
 from truckvla.actions import MU_A, MU_K, SIGMA_A, SIGMA_K
 from truckvla.backbones.base import history_features, history_from_tokens, history_tokens
 from truckvla.config import ExpertConfig
-from truckvla.expert import ActionExpert, ctrv_prior, load_expert, save_expert
+from truckvla.expert import ActionExpert, load_expert, save_expert, turn_rate_prior
 from truckvla.flow import cfm_loss, euler_sample, interpolate
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 PLAIN = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
-FITTED = replace(PLAIN, prior="ctrv", flow_scale="fitted", ego_input=True)
+FITTED = replace(PLAIN, prior="turn_rate", flow_scale="fitted", ego_input=True)
 DIM = 64  # history_tokens needs a multiple of 32
 IMAGE_TOKENS = 4
 
@@ -47,8 +47,8 @@ def test_the_history_span_decodes_to_the_poses_and_speed_it_encodes():
     assert torch.allclose(decoded[..., 3], expected[..., 3], atol=0.02)  # m/s
 
 
-def test_ctrv_prior_is_zero_acceleration_and_the_arcs_curvature():
-    prior = ctrv_prior(history_from_tokens(history_tokens(arc_history(3, 22.0, 1 / 250), DIM)))
+def test_turn_rate_prior_is_zero_acceleration_and_the_arcs_curvature():
+    prior = turn_rate_prior(history_from_tokens(history_tokens(arc_history(3, 22.0, 1 / 250), DIM)))
     assert prior.shape == (3, 64, 2)
     assert torch.allclose(prior[..., 0], torch.full((3, 64), (0 - MU_A) / SIGMA_A))
     curvature = prior[..., 1] * SIGMA_K + MU_K
@@ -57,7 +57,7 @@ def test_ctrv_prior_is_zero_acceleration_and_the_arcs_curvature():
 
 def test_a_stopped_vehicle_gets_a_finite_prior():
     still = torch.zeros(2, 16, 3)
-    prior = ctrv_prior(history_from_tokens(history_tokens(still, DIM)))
+    prior = turn_rate_prior(history_from_tokens(history_tokens(still, DIM)))
     assert torch.isfinite(prior).all()
     assert torch.allclose(prior[..., 1], torch.full((2, 64), (0 - MU_K) / SIGMA_K), atol=1e-3)
 

@@ -181,7 +181,7 @@ class ExpertConfig:
     ffn_mult: int  # MLP hidden width = ffn_mult * d_model
     n_fourier: int  # Fourier frequencies per scalar input (accel, curvature, flow time)
     sample_steps: int  # Euler steps K of the sampler on an even grid over flow time [0, 1]
-    prior: Literal["none", "ctrv"] = "none"  # centre of the flow's noise (truckvla.expert, "Flow space")
+    prior: Literal["none", "turn_rate"] = "none"  # centre of the flow's noise (truckvla.expert, "Flow space")
     flow_scale: Literal["unit", "fitted"] = "unit"  # per-waypoint noise scale, fitted on the Base corpus
     ego_input: bool = False  # the 16 history poses also enter every action token (not only via attention)
 
@@ -190,8 +190,8 @@ class ExpertConfig:
             _positive(name, getattr(self, name))
         if self.d_model % self.n_heads:
             raise ValueError(f"n_heads: must divide d_model={self.d_model}, got {self.n_heads}")
-        if self.prior not in ("none", "ctrv"):
-            raise ValueError(f"prior: must be 'none' or 'ctrv', got {self.prior!r}")
+        if self.prior not in ("none", "turn_rate"):
+            raise ValueError(f"prior: must be 'none' or 'turn_rate', got {self.prior!r}")
         if self.flow_scale not in ("unit", "fitted"):
             raise ValueError(f"flow_scale: must be 'unit' or 'fitted', got {self.flow_scale!r}")
         if not isinstance(self.ego_input, bool):

@@ -34,8 +34,8 @@ Driving actions are tiny next to unit noise: the normalized curvature of a highw
 ~0.03 around the vehicle's current one, and a 0.003 error is a metre at 6.4 s. So the flow does not
 start from ``N(0, I)`` but from ``x_0 = prior + s * eps``:
 
-* ``prior`` [B, 64, 2]: with ``prior = "ctrv"`` the constant-turn-rate plan of the window's own
-  history (acceleration 0, curvature = yaw rate / speed, :func:`ctrv_prior`), read from the history
+* ``prior`` [B, 64, 2]: with ``prior = "turn_rate"`` the constant-turn-rate plan of the window's own
+  history (acceleration 0, curvature = yaw rate / speed, :func:`turn_rate_prior`), read from the history
   span of the context (the last 16 tokens; truckvla.backbones.base.history_from_tokens), so every
   caller keeps passing just the context; "none" is the plain ``N(0, I)`` flow;
 * ``s`` [64, 2] (the ``flow_scale`` buffer): with "fitted", the per-waypoint std of ``x* - prior``
@@ -78,7 +78,7 @@ __all__ = [
     "CheckpointError",
     "ContextMemory",
     "ExpertOutput",
-    "ctrv_prior",
+    "turn_rate_prior",
     "fourier_features",
     "load_expert",
     "read_checkpoint",
@@ -230,12 +230,12 @@ class ActionExpert(nn.Module):
             raise ValueError(f"prior/ego_input read the last {N_HISTORY} context tokens (the history span); "
                              f"the context has {context.shape[1]}")
         poses = history_from_tokens(context[:, -N_HISTORY:])
-        prior = ctrv_prior(poses, self.horizon)
+        prior = turn_rate_prior(poses, self.horizon)
         if self.cfg.prior == "none":
             prior = torch.zeros_like(prior)
         ego = None
         if self.ego_proj is not None:
-            ego = self.ego_proj(torch.cat((poses.flatten(1), ctrv_prior(poses, 1)[:, 0, 1:]), -1))
+            ego = self.ego_proj(torch.cat((poses.flatten(1), turn_rate_prior(poses, 1)[:, 0, 1:]), -1))
         return ContextMemory(kv, prior, ego)
 
     def source(self, noise: Tensor, memory: ContextMemory) -> Tensor:
@@ -288,7 +288,7 @@ def _per_candidate(t: Tensor, n: int) -> Tensor:
     return t if g == 1 else t.repeat_interleave(g, 0)
 
 
-def ctrv_prior(poses: Tensor, horizon: int = N_FUTURE) -> Tensor:
+def turn_rate_prior(poses: Tensor, horizon: int = N_FUTURE) -> Tensor:
     """The constant-turn-rate, constant-velocity plan in the action space, [B, horizon, 2] normalized:
     acceleration 0 and the curvature yaw_rate / max(v0, PRIOR_MIN_SPEED), the yaw rate being the
     least-squares slope of the last PRIOR_FIT_POSES history yaws. poses [B, 16, 4] (x, y, yaw, speed)."""
