@@ -23,12 +23,13 @@ import stages.runs
 import stages.sft
 import stages.split
 import stages.synth
+from stages.catalog import BASE, made_by
 from stages.common import StageError
 from truckvla.config import load_params
 
 REPO = Path(__file__).resolve().parents[1]
 EXPERIMENT = "test-sft-stage"  # = conftest.SMOKE_SFT_EXPERIMENT
-MODELS = ("base", "sft-targeted", "sft-general", "sft-general-targeted")
+MODELS = (BASE.name, *(m.name for m in made_by("sft")))  # every model the base and sft stages train
 
 
 @pytest.fixture(scope="module")
