@@ -77,11 +77,14 @@ stages:
       - truckvla/backbones
       - truckvla/cache.py
       - truckvla/config.py
+      - truckvla/device.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
       - data/windows
     params:
       - profile
+      - compute                 # the torch device (truckvla/device.py)
+      - profiles.${profile}.compute
       - embed
       - profiles.${profile}.embed
     outs:
@@ -104,6 +107,7 @@ stages:
       - truckvla/cache.py
       - truckvla/config.py
       - truckvla/datasets.py
+      - truckvla/device.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs/__init__.py
@@ -115,6 +119,8 @@ stages:
       - data/cache
     params:
       - profile
+      - compute
+      - profiles.${profile}.compute
       - expert
       - profiles.${profile}.expert
       - base
@@ -138,6 +144,7 @@ stages:
       - truckvla/cache.py
       - truckvla/config.py
       - truckvla/datasets.py
+      - truckvla/device.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs/__init__.py
@@ -150,6 +157,8 @@ stages:
       - data/models/base
     params:
       - profile
+      - compute
+      - profiles.${profile}.compute
       - expert
       - profiles.${profile}.expert
       - sft
@@ -176,6 +185,7 @@ stages:
       - truckvla/cache.py
       - truckvla/config.py
       - truckvla/datasets.py
+      - truckvla/device.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs/__init__.py
@@ -190,6 +200,8 @@ stages:
       - data/models/sft-targeted
     params:
       - profile
+      - compute
+      - profiles.${profile}.compute
       - expert
       - profiles.${profile}.expert
       - fvs
@@ -225,6 +237,7 @@ stages:
       - truckvla/cache.py
       - truckvla/config.py
       - truckvla/datasets.py
+      - truckvla/device.py
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py
@@ -239,6 +252,8 @@ stages:
       - data/models/base
     params:
       - profile
+      - compute
+      - profiles.${profile}.compute
       - split
       - profiles.${profile}.split
       - expert
@@ -267,6 +282,7 @@ stages:
       - truckvla/cache.py
       - truckvla/config.py
       - truckvla/datasets.py
+      - truckvla/device.py
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py
@@ -289,6 +305,8 @@ stages:
       - data/models/fvs-transformer
     params:
       - profile
+      - compute
+      - profiles.${profile}.compute
       - expert.sample_steps     # compared with each model's own, never applied
       - profiles.${profile}.expert
       - fvs.alpha               # likewise
@@ -317,6 +335,7 @@ stages:
       - truckvla/baselines.py
       - truckvla/config.py
       - truckvla/datasets.py
+      - truckvla/device.py
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py

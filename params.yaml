@@ -3,6 +3,10 @@
 # the active one (or run `dvc exp run -S profile=smoke`). Validated on load by truckvla.config.
 profile: default
 
+compute:                 # where torch runs: embed, base, sft, fvs, sweep and eval read this section
+  device: auto           # auto | cpu | cuda | cuda:N; auto = the GPU when torch sees one, else the CPU
+  amp: false             # bf16 autocast on CUDA: faster, numbers differ at bf16 precision (docs/perf.md)
+
 synth:
   enabled: true          # set false when ingest.sources point at your own logs
   base_seed: 20261215
@@ -221,6 +225,7 @@ orchestration:           # Prefect flows over the DVC stages (pipeline/flows.py,
 profiles:                # every profile lists every section ({} = no override): dvc.yaml tracks
                          # profiles.${profile}.<section> for each section a stage reads
   smoke:                 # the test suite's end-to-end profile: a few minutes
+    compute: {}
     synth:
       duration_s: 10.0
       car:
@@ -276,6 +281,7 @@ profiles:                # every profile lists every section ({} = no override):
     report: {}
     orchestration: {}
   default:
+    compute: {}
     synth: {}
     ingest: {}
     split: {}
@@ -288,6 +294,7 @@ profiles:                # every profile lists every section ({} = no override):
     report: {}
     orchestration: {}
   paper:                 # the paper's scenario counts (needs a large machine)
+    compute: {}
     synth:
       car:
         construction: 1000

@@ -41,6 +41,7 @@ from truckvla.backbones import (
 )
 from truckvla.cache import REPORT_FILE, CacheWriter, set_active
 from truckvla.config import EmbedConfig
+from truckvla.device import describe, torch_device
 
 OUT = Path("data/cache")
 
@@ -109,12 +110,14 @@ def encode_task(task: list[tuple[str, list[bytes], np.ndarray]]):
 
 
 def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
-          backbone: FrozenBackbone | None = None) -> dict:
+          backbone: FrozenBackbone | None = None, device: torch.device | str = "cpu") -> dict:
     """Embed every window of ``windows_dir`` not yet cached under ``root``; returns the report.
 
     ``backbone``: an already built instance of what ``cfg`` describes (tests and benchmarks reuse one);
-    worker processes always build their own from ``cfg``.
+    worker processes always build their own from ``cfg``. On a CUDA ``device`` one process encodes
+    (batches of ``embed.batch_windows``) on the GPU.
     """
+    device = torch.device(device)
     global _backbone
     start = time.perf_counter()
     table = read_windows(windows_dir)
@@ -180,7 +183,7 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
         del store
 
     tasks = [todo[i : i + cfg.batch_windows] for i in range(0, len(todo), cfg.batch_windows)]
-    n_workers = min(workers(cfg.workers), max(1, len(tasks)))
+    n_workers = 1 if device.type == "cuda" else min(workers(cfg.workers), max(1, len(tasks)))
     embedded, calls, images, cpu_seconds = 0, 0, 0, 0.0
     progress = tqdm(total=len(todo), desc=f"embed {backbone.backbone_id}", unit="window", disable=not todo)
     t_encode = time.perf_counter()
@@ -202,7 +205,7 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
 
     if tasks and n_workers == 1:
         threads = torch.get_num_threads()
-        _backbone = backbone
+        _backbone = backbone.to(device)
         torch.set_num_threads(1)  # the cache bits must not depend on the worker count
         tune_malloc()
         try:
@@ -240,6 +243,7 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
         "backbone_calls": calls,
         "images_encoded": images,
         "workers": n_workers if tasks else 0,
+        "device": describe(device),
         "shards_written": writer.shards_written,
         "seconds": round(time.perf_counter() - start, 2),
         "images_per_s": round(images / encode_seconds, 1) if images else None,
@@ -261,7 +265,8 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
 
 
 def main() -> None:
-    embed(params().embed)
+    p = params()
+    embed(p.embed, device=torch_device(p.compute.device))
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ from stages.common import StageError, params, run, workers, write_json
 from stages.runs import load_inputs, load_trained_expert, peak_rss_mb, split_windows
 from stages.tracking import Tracker, git_commit
 from truckvla.config import Params
+from truckvla.device import describe, torch_device
 from truckvla.evaluation import (
     ExpertMethods,
     balanced_windows,
@@ -135,9 +136,11 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
     p = params()
     inputs = load_inputs()
-    _WORKER.update(
-        p=p, inputs=inputs, groups=load_methods(inputs.cache.dim)[0], test=test_windows(p, inputs)[0]
-    )
+    device = torch_device(p.compute.device)
+    groups = [g.to(device) for g in load_methods(inputs.cache.dim)[0]]
+    for g in groups:
+        g.amp = p.compute.amp
+    _WORKER.update(p=p, inputs=inputs, groups=groups, test=test_windows(p, inputs)[0])
 
 
 def _rollout_task(task: tuple[int, int]) -> tuple[int, dict]:
@@ -148,13 +151,14 @@ def _rollout_task(task: tuple[int, int]) -> tuple[int, dict]:
     return seed, w["groups"][index].predict(w["test"], w["inputs"].cache, noise)
 
 
-def rollouts(p: Params, n_groups: int) -> dict[int, dict]:
+def rollouts(p: Params, n_groups: int, device: torch.device) -> dict[int, dict]:
     """{seed: {method: trajectories}} of every learned method, the (seed, group) tasks spread over
-    eval.workers processes (spawned: the parent may hold an initialised OpenMP pool)."""
+    eval.workers processes (spawned: the parent may hold an initialised OpenMP pool); on a GPU, all in
+    this process."""
     tasks = [(seed, g) for seed in p.eval.seeds for g in range(n_groups)]
     out: dict[int, dict] = {seed: {} for seed in p.eval.seeds}
     bar = tqdm(total=len(tasks), desc="eval", unit="rollout set")
-    n_workers = min(workers(p.eval.workers), len(tasks))
+    n_workers = 1 if device.type == "cuda" else min(workers(p.eval.workers), len(tasks))
     if n_workers == 1:
         _init_worker()
         results = map(_rollout_task, tasks)
@@ -174,6 +178,7 @@ def rollouts(p: Params, n_groups: int) -> dict[int, dict]:
 def _main(p: Params) -> None:
     cfg = p.eval
     start = time.perf_counter()
+    device = torch_device(p.compute.device)
     inputs = load_inputs()
     groups, settings = load_methods(inputs.cache.dim)  # fail here, naming the stage, before any worker starts
     differences = params_differences(p, settings)
@@ -194,7 +199,7 @@ def _main(p: Params) -> None:
     per_seed: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS}
     window_rows, scenario_rows, examples = [], [], {}
     ctrv = ctrv_trajectories(test, cfg.candidates)
-    learned = rollouts(p, len(groups))
+    learned = rollouts(p, len(groups), device)
     for seed in cfg.seeds:
         trajectories = {CTRV.name: ctrv, **learned[seed]}
         for method in METHODS:
@@ -225,6 +230,7 @@ def _main(p: Params) -> None:
             "short_scenarios": short,
             "inference": settings,  # each model's own, from its config.json
             "params_differ": differences,
+            "device": describe(device),
         },
         "methods": methods,
         "wall_s": round(wall, 1),

@@ -30,6 +30,7 @@ from stages.common import StageError, params, run, write_json
 from stages.runs import METRICS_FILE, init_from, load_inputs, peak_rss_mb, split_windows
 from stages.tracking import Tracker, git_commit
 from truckvla.config import FVSConfig, Params
+from truckvla.device import describe, torch_device
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
 from truckvla.steer_training import eta_reference, freeze, train_steering, validate_steering
 from truckvla.steering import ARCHS, SteeringSpec, build_steering, n_trainable, steering_specs
@@ -89,11 +90,13 @@ def main() -> None:
 
 
 def _main(p: Params, cfg: FVSConfig) -> dict[str, dict]:
+    device = torch_device(p.compute.device)
     inputs = load_inputs()
     expert, init_id = load_frozen_sft(p, inputs.cache.dim)
+    expert.to(device)
     train = split_windows(inputs, CORPUS, "train")
     val = split_windows(inputs, CORPUS, "val").spread(cfg.train.val_max_windows)
-    contexts = Preloaded(inputs.cache, list(train.window_ids) + list(val.window_ids))
+    contexts = Preloaded(inputs.cache, list(train.window_ids) + list(val.window_ids), device=device)
 
     t0 = time.perf_counter()
     sft_val = validate_steering(expert, None, val, contexts, cfg.train.val_seed, cfg.train.val_samples)
@@ -114,12 +117,12 @@ def _main(p: Params, cfg: FVSConfig) -> dict[str, dict]:
     summaries = {}
     for name, spec in all_specs.items():
         summaries[name] = train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, tracker,
-                                    sft_val, reference, counts)
+                                    sft_val, reference, counts, device)
     return summaries
 
 
 def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, tracker, sft_val, reference,
-              counts) -> dict:
+              counts, device) -> dict:
     cfg = p.fvs
     out_dir = model(name).directory
     shutil.rmtree(out_dir, ignore_errors=True)
@@ -129,7 +132,7 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
     run_params = {"model": name, "stage": STAGE, "init": init_id.split(":")[0], "profile": p.profile,
                   "fvs": asdict(cfg), "spec": asdict(spec), "expert": asdict(p.expert),
                   "n_params": counts[name], "n_train_windows": len(train), "n_val_windows": len(val),
-                  "eta_reference": reference}
+                  "eta_reference": reference, "device": describe(device), "amp": p.compute.amp}
     tags = {"stage": STAGE, "model": name, "sft.init": init_id, **git_commit(), **inputs.data_tags}
     tracked = tracker.start_run(name, params=run_params, tags=tags)
     start = time.perf_counter()
@@ -138,7 +141,7 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
                                 init_val=sft_val, meta={"model": name, "init": init_id,
                                                         "backbone": inputs.cache_dir.name,
                                                         "inference": inference_settings(p, spec)},
-                                log=tracked, desc=name)
+                                log=tracked, desc=name, device=device, amp=p.compute.amp)
     except NonFiniteLossError as e:
         tracked.set_tags({"error": str(e)[:5000]})
         tracked.end("FAILED")
@@ -169,6 +172,7 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
         "train_s": round(result.train_s, 2),
         "steps_per_s": round(result.steps_per_s(), 3),
         "peak_rss_mb": round(peak_rss_mb(), 1),
+        "device": run_params["device"],
         "mlflow_run_id": tracked.run_id,
     }
     write_json(out_dir / METRICS_FILE, summary)

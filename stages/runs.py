@@ -29,6 +29,7 @@ from stages.windows import WindowSource
 from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, active_cache_dir, read_active
 from truckvla.config import EmbedConfig, ExpertConfig, Params, TrainConfig
 from truckvla.datasets import WindowSet, WindowTable, read_window_table
+from truckvla.device import describe, torch_device
 from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fingerprint
 from truckvla.training import VAL_METRIC, ContextSource, NonFiniteLossError, train_expert, validate
 
@@ -187,6 +188,7 @@ def train_model(
     """Train one model, track it as one MLflow run and write data/models/<name>/; returns its summary
     (also written as metrics.json). `extra_val` sets are evaluated with the selected weights (same
     seeded noise), e.g. Base on truck windows."""
+    device = torch_device(params.compute.device)
     out_dir = out_dir or MODELS / name
     work_dir = WORK / name
     shutil.rmtree(out_dir, ignore_errors=True)
@@ -204,6 +206,8 @@ def train_model(
         "context_tokens": inputs.cache.n_tokens,
         "context_dim": inputs.cache.dim,
         "backbone": inputs.cache_dir.name,
+        "device": describe(device),
+        "amp": params.compute.amp,
     }
     tags = {"stage": stage, "model": name, **git_commit(), **inputs.data_tags}
     run = (
@@ -228,6 +232,8 @@ def train_model(
             log=run,
             progress=progress,
             desc=name,
+            device=device,
+            amp=params.compute.amp,
         )
         extra = {}
         for key, windows in (extra_val or {}).items():
@@ -270,6 +276,7 @@ def train_model(
         "steps_per_s": round(result.steps_per_s(train_cfg.steps - (result.resumed_from or 0)), 2),
         "resumed_from": result.resumed_from,
         "peak_rss_mb": round(peak_rss_mb(), 1),
+        "device": run_params["device"],
         "mlflow_run_id": run.run_id if run else None,
     }
     write_json(out_dir / METRICS_FILE, summary)

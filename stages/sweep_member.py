@@ -16,6 +16,7 @@ from stages.common import StageError, write_json
 from stages.runs import METRICS_FILE, init_from, load_inputs, split_windows, train_model
 from stages.tracking import TrackedRun, Tracker
 from truckvla.config import Params
+from truckvla.device import torch_device
 from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores
 from truckvla.training import torch_threads
 
@@ -49,6 +50,7 @@ def parent_run_id(tracker, key: str, params: dict) -> str:
 
 def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) -> dict:
     start = time.perf_counter()
+    torch_device(p.compute.device)  # refuse an unusable device before any work
     inputs = load_inputs()
     try:
         scenarios = inputs.manifest["budgets"][source][str(budget)][draw]

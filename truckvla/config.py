@@ -9,6 +9,7 @@ errors name the key path, the expected type and what was found.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -19,6 +20,7 @@ from typing import Any, Literal
 import yaml
 
 PROFILES = ("smoke", "default", "paper")
+DEVICE_SPEC = re.compile(r"auto|cpu|cuda(:\d+)?")  # compute.device
 
 
 class ParamsError(ValueError):
@@ -486,8 +488,21 @@ class OrchestrationConfig:
 
 
 @dataclass(frozen=True)
+class ComputeConfig:
+    """Where torch runs, for every stage that runs a model (truckvla/device.py)."""
+
+    device: str  # auto | cpu | cuda | cuda:N
+    amp: bool  # bf16 autocast of the forward passes on CUDA
+
+    def __post_init__(self):
+        if not DEVICE_SPEC.fullmatch(self.device):
+            raise ValueError(f"device: expected auto, cpu, cuda or cuda:N, got {self.device!r}")
+
+
+@dataclass(frozen=True)
 class Params:
     profile: Literal["smoke", "default", "paper"]  # the active profile
+    compute: ComputeConfig
     synth: SynthConfig
     ingest: IngestConfig
     split: SplitConfig

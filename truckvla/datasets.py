@@ -9,6 +9,7 @@ scenario id, so every split stays scenario-disjoint.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,8 +40,13 @@ class WindowSet:
     def __len__(self) -> int:
         return len(self.window_ids)
 
+    def to(self, device: torch.device | str) -> WindowSet:
+        """The same windows with their tensors on `device`."""
+        return dataclasses.replace(self, history=self.history.to(device), future=self.future.to(device),
+                                   v0=self.v0.to(device), actions=self.actions.to(device))
+
     def subset(self, index: Sequence[int] | Tensor) -> WindowSet:
-        idx = torch.as_tensor(index, dtype=torch.long)
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.v0.device)
         pick = idx.tolist()
         return WindowSet(
             tuple(self.window_ids[i] for i in pick),

@@ -22,6 +22,7 @@ from torch import Tensor
 from truckvla.actions import DT, N_FUTURE, N_HISTORY, actions_to_trajectory
 from truckvla.baselines import ctrv_predict
 from truckvla.datasets import WindowSet
+from truckvla.device import autocast, device_of
 from truckvla.expert import ActionExpert, ContextMemory
 from truckvla.flow import euler_sample
 from truckvla.metrics import aggregate_windows, mean_std, oracle_metrics, per_scenario_means, window_metrics
@@ -83,11 +84,18 @@ class ExpertMethods:
     steered: dict[str, FlowVelocitySteering] = field(default_factory=dict)
     alphas: dict[str, float] = field(default_factory=dict)  # each steered model's own alpha (its config.json)
     blind: bool = False  # the expert sees only the history span: image tokens zeroed (vision ablation)
+    amp: bool = False  # bf16 autocast of the rollouts on CUDA (truckvla/device.py)
 
     def __post_init__(self):
         if set(self.alphas) != set(self.steered):
             raise ValueError(f"every steered model needs its own alpha: steered {sorted(self.steered)}, "
                              f"alphas {sorted(self.alphas)}")
+
+    def to(self, device: torch.device | str) -> ExpertMethods:
+        """Move the expert and its residual and steering modules to `device` (in place); returns self."""
+        for module in (self.expert, *self.residuals.values(), *self.steered.values()):
+            module.to(device)
+        return self
 
     @property
     def names(self) -> list[str]:
@@ -110,22 +118,27 @@ class ExpertMethods:
     def predict(
         self, windows: WindowSet, contexts: ContextSource, noise: Tensor, rows_per_call: int = ROLLOUT_ROWS
     ) -> dict[str, Tensor]:
-        """{method: trajectories [N, G, 64, 3]} for noise [N, G, 64, 2]; each window's G candidates are
-        one batch sharing its projected context."""
+        """{method: trajectories [N, G, 64, 3], on the CPU} for noise [N, G, 64, 2]; each window's G
+        candidates are one batch sharing its projected context. Runs where the expert is (the modules
+        must be on the same device)."""
         if self.blind:
             contexts = WithoutImages(contexts, N_HISTORY)
         modules = [self.expert, *self.residuals.values(), *self.steered.values()]
         for m in modules:
             m.eval()
+        device = device_of(self.expert)
         n, g = noise.shape[:2]
         per = max(1, rows_per_call // g)
         parts: dict[str, list[Tensor]] = {name: [] for name in self.names}
         for start in range(0, n, per):
             rows = list(range(start, min(start + per, n)))
-            memory = self.expert.encode_context(contexts.get([windows.window_ids[i] for i in rows]))
+            ctx = contexts.get([windows.window_ids[i] for i in rows]).to(device)
             chunk = noise[start : start + len(rows)]
-            for name, actions in self._rollouts(memory, chunk.reshape(-1, *noise.shape[2:])).items():
-                parts[name].append(actions.view(chunk.shape))
+            with autocast(device, self.amp):
+                memory = self.expert.encode_context(ctx)
+                rollouts = self._rollouts(memory, chunk.reshape(-1, *noise.shape[2:]).to(device))
+            for name, actions in rollouts.items():
+                parts[name].append(actions.float().cpu().view(chunk.shape))
         v0 = windows.v0[:, None]
         return {name: actions_to_trajectory(torch.cat(p), v0) for name, p in parts.items()}
 

@@ -26,6 +26,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor
 
+from truckvla.device import randn
 from truckvla.expert import ActionExpert, ContextMemory
 
 TAU_MAX = 0.999
@@ -51,7 +52,7 @@ def sample_tau(
     device: torch.device | str = "cpu",
 ) -> Tensor:
     """n training flow times: 0.999 (1 - u), u ~ Beta(1.5, 1) (inverse CDF u = U^(2/3)) or U(0, 1)."""
-    uni = torch.rand(n, generator=generator, device=device)
+    uni = torch.rand(n, generator=generator).to(device)  # drawn on the CPU: the same taus on every device
     if schedule == "beta":
         u = uni.pow(2.0 / 3.0)
     elif schedule == "uniform":
@@ -80,7 +81,7 @@ def cfm_loss(
     """The conditional flow-matching MSE. Noise and flow time are drawn from `generator` unless given."""
     n = x_star.shape[0]
     if eps is None:
-        eps = torch.randn(x_star.shape, generator=generator, dtype=x_star.dtype, device=x_star.device)
+        eps = randn(x_star.shape, generator, x_star.device, x_star.dtype)
     if tau is None:
         tau = sample_tau(n, generator, schedule, device=x_star.device).to(x_star.dtype)
     memory = context if isinstance(context, ContextMemory) else expert.encode_context(context)

@@ -38,6 +38,7 @@ from torch import Tensor
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import FVSConfig
 from truckvla.datasets import WindowSet
+from truckvla.device import autocast, device_of, randn
 from truckvla.expert import ActionExpert, ContextMemory
 from truckvla.flow import euler_sample
 from truckvla.metrics import ade, fde, scenario_equal_mean
@@ -117,12 +118,13 @@ def _weights(cfg: FVSConfig) -> ImitationWeights:
 def frozen_errors(expert: ActionExpert, windows: WindowSet, contexts: ContextSource, seed: int,
                   batch: int = VAL_BATCH) -> Tensor:
     """ADE@6.4s [N] of one frozen rollout per window from seeded noise (the difficulty statistics)."""
-    gen = step_generator(seed, 0, _STATS_PURPOSE)
-    noise = torch.randn(len(windows), expert.horizon, 2, generator=gen)
+    device = device_of(expert)
+    windows = windows.to(device)
+    noise = randn((len(windows), expert.horizon, 2), step_generator(seed, 0, _STATS_PURPOSE), device)
     out = []
     for start in range(0, len(windows), batch):
         rows = torch.arange(start, min(start + batch, len(windows)))
-        ctx = contexts.get([windows.window_ids[i] for i in rows.tolist()])
+        ctx = contexts.get([windows.window_ids[i] for i in rows.tolist()]).to(device)
         actions = euler_sample(expert, ctx, noise[rows], expert_grad=False).actions
         pred = actions_to_trajectory(actions, windows.v0[rows], check_finite=False)
         out.append(ade(pred, windows.future[rows]))
@@ -154,16 +156,19 @@ def validate_steering(expert: ActionExpert, module: Module | None, windows: Wind
     so module None reproduces the SFT validation number."""
     if len(windows) == 0:
         raise ValueError("validation set is empty")
+    device = device_of(expert)
+    windows = windows.to(device)
     was = module.training if module is not None else False
     if module is not None:
         module.eval()
     expert.eval()
-    noise = _val_noise(len(windows), samples, expert.horizon, seed)
+    noise = _val_noise(len(windows), samples, expert.horizon, seed).to(device)
     per_batch = max(VAL_BATCH // samples, 1)
     ades, fdes = [], []
     for start in range(0, len(windows), per_batch):
         rows = torch.arange(start, min(start + per_batch, len(windows)))
-        memory = expert.encode_context(contexts.get([windows.window_ids[i] for i in rows.tolist()]))
+        ctx = contexts.get([windows.window_ids[i] for i in rows.tolist()]).to(device)
+        memory = expert.encode_context(ctx)
         b = len(rows)
         actions = _sample(expert, module, memory, noise[rows].reshape(b * samples, *noise.shape[2:]), alpha)
         actions = actions.view(b, samples, *noise.shape[2:])
@@ -224,10 +229,11 @@ class _Probe:
     """A fixed batch (windows spread over the training scenarios, fixed noise) to track the objective."""
 
     def __init__(self, expert: ActionExpert, train: WindowSet, contexts: ContextSource, seed: int):
-        self.windows = train.spread(PROBE_WINDOWS)
-        self.ctx = contexts.get(list(self.windows.window_ids))
+        device = device_of(expert)
+        self.windows = train.spread(PROBE_WINDOWS).to(device)
+        self.ctx = contexts.get(list(self.windows.window_ids)).to(device)
         gen = step_generator(seed, 0, _PROBE_PURPOSE)
-        self.noise = torch.randn(len(self.windows), expert.horizon, 2, generator=gen)
+        self.noise = randn((len(self.windows), expert.horizon, 2), gen, device)
 
     @torch.no_grad()
     def __call__(self, expert: ActionExpert, module: Module, cfg: FVSConfig,
@@ -250,28 +256,34 @@ class _Probe:
 def train_steering(module: Module, expert: ActionExpert, train: WindowSet, val: WindowSet,
                    contexts: ContextSource, cfg: FVSConfig, out_dir: str | Path | None, *, reference: float,
                    init_val: dict[str, float] | None = None, meta: dict | None = None,
-                   log: MetricSink | None = None, progress: bool = True, desc: str = "steer") -> SteerResult:
+                   log: MetricSink | None = None, progress: bool = True, desc: str = "steer",
+                   device: torch.device | str = "cpu", amp: bool = False) -> SteerResult:
     """Train `module` (FVS or FAR) on the frozen `expert` for cfg.train.steps updates, select on `val`.
 
     `reference` is the training-set statistic of eta (:func:`eta_reference`). `init_val` may pass the
     frozen SFT's validation (the zero-initialized module reproduces it exactly) to skip recomputing it.
     The selected weights end in `module` and, with `out_dir`, in its checkpoint (truckvla.steering).
+    `device`: where both train (they move there; random draws stay on the CPU, truckvla/device.py);
+    `amp`: bf16 autocast on CUDA.
     """
     if len(train) == 0:
         raise ValueError("the training set is empty")
     with torch_threads(cfg.train.threads):
         return _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_val, meta or {},
-                      log, progress, desc)
+                      log, progress, desc, torch.device(device), amp)
 
 
 def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_val, meta, log, progress,
-           desc) -> SteerResult:
+           desc, device, amp) -> SteerResult:
     from tqdm import tqdm
 
     t_call = time.perf_counter()
     tc = cfg.train
-    freeze(expert)
-    train_ctx, val_ctx = Preloaded(contexts, train.window_ids), Preloaded(contexts, val.window_ids)
+    freeze(expert).to(device)
+    module.to(device)
+    train, val = train.to(device), val.to(device)
+    train_ctx = Preloaded(contexts, train.window_ids, device=device)
+    val_ctx = Preloaded(contexts, val.window_ids, device=device)
     probe = _Probe(expert, train, train_ctx, tc.seed)
     opt = _optimizer(module, tc)  # the shared AdamW setup (duck-typed: lr, weight_decay)
 
@@ -293,12 +305,13 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
         for step in range(tc.steps):
             t0 = time.perf_counter()
             rows = batch_indices(step, len(train), tc.batch_size, tc.seed)
-            noise = torch.randn(len(rows), expert.horizon, 2, generator=step_generator(tc.seed, step))
+            noise = randn((len(rows), expert.horizon, 2), step_generator(tc.seed, step), device)
             lr = apply_lr(opt, tc, step)
             with torch.no_grad():
                 memory = expert.encode_context(train_ctx[rows])
-            loss, terms = steer_loss(expert, module, memory, noise, train.actions[rows], train.v0[rows],
-                                     train.future[rows], cfg, reference)
+            with autocast(device, amp):
+                loss, terms = steer_loss(expert, module, memory, noise, train.actions[rows], train.v0[rows],
+                                         train.future[rows], cfg, reference)
             bad, grad_norm = optimizer_step(opt, list(module.parameters()), loss, tc.grad_clip)
             if bad is not None:
                 raise NonFiniteLossError(step, [train.window_ids[i] for i in rows.tolist()], bad, None)

@@ -46,6 +46,7 @@ from tqdm import tqdm
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import TrainConfig
 from truckvla.datasets import WindowSet
+from truckvla.device import autocast, device_of, randn
 from truckvla.expert import ActionExpert, CheckpointError, check_state_fits, save_expert, state_fingerprint
 from truckvla.flow import best_of, cfm_loss, sample_tau
 from truckvla.metrics import ade, fde, scenario_equal_mean
@@ -235,10 +236,12 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> Tensor:
 class Preloaded(_View):
     """The contexts of one window set, read once into one tensor when they fit PRELOAD_MAX_BYTES (else
     read per batch from the source): by position (``ctx[rows]``) or by window id (``ctx.get(ids)``, so
-    it is a ContextSource too). Every training loop (experts, FVS, residuals) reads contexts through it."""
+    it is a ContextSource too). Every training loop (experts, FVS, residuals) reads contexts through it.
+    The tokens live on `device` (read once, so no batch is copied per step)."""
 
-    def __init__(self, source: ContextSource, window_ids: Sequence[str], chunk: int = 512):
-        self.source, self.window_ids = source, list(window_ids)
+    def __init__(self, source: ContextSource, window_ids: Sequence[str], chunk: int = 512,
+                 device: torch.device | str = "cpu"):
+        self.source, self.window_ids, self.device = source, list(window_ids), torch.device(device)
         self._row = {w: i for i, w in enumerate(self.window_ids)}
         nbytes = len(self.window_ids) * source.n_tokens * source.dim * 4
         self.tokens: Tensor | None = None
@@ -246,7 +249,8 @@ class Preloaded(_View):
             parts = [
                 source.get(self.window_ids[i : i + chunk]) for i in range(0, len(self.window_ids), chunk)
             ]
-            self.tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
+            tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
+            self.tokens = tokens.to(self.device, non_blocking=True)
 
     def __contains__(self, window_id: str) -> bool:
         return window_id in self._row
@@ -254,7 +258,7 @@ class Preloaded(_View):
     def __getitem__(self, rows: Tensor) -> Tensor:
         if self.tokens is not None:
             return self.tokens[rows]
-        return self.source.get([self.window_ids[i] for i in rows.tolist()]).float()
+        return self.source.get([self.window_ids[i] for i in rows.tolist()]).float().to(self.device)
 
     def get(self, window_ids: Sequence[str]) -> Tensor:
         try:
@@ -333,21 +337,24 @@ def validate(
     """Seeded-noise validation: ADE@6.4s / FDE@6.4s (scenario-equal means, metres) of `samples` Euler
     rollouts per window (noise drawn with `seed` in window order, errors averaged over the draws;
     all draws of a window share its context in one batch), and the FM loss at seeded (eps, tau).
-    Deterministic for a given expert, window set, seed and sample count."""
+    Deterministic for a given expert, window set, seed and sample count; runs where the expert is."""
     if len(windows) == 0:
         raise ValueError("validation set is empty")
-    ctx = contexts if isinstance(contexts, Preloaded) else Preloaded(contexts, windows.window_ids)
+    device = device_of(expert)
+    windows = windows.to(device)
+    if not isinstance(contexts, Preloaded):
+        contexts = Preloaded(contexts, windows.window_ids, device=device)
     was_training = expert.training
     expert.eval()
-    noise = _val_noise(len(windows), samples, expert.horizon, seed)
+    noise = _val_noise(len(windows), samples, expert.horizon, seed).to(device)
     fm_gen = torch.Generator().manual_seed(_seed(seed, 2))
-    eps = torch.randn(len(windows), expert.horizon, 2, generator=fm_gen)
-    tau = sample_tau(len(windows), fm_gen, "uniform")
+    eps = randn((len(windows), expert.horizon, 2), fm_gen, device)
+    tau = sample_tau(len(windows), fm_gen, "uniform", device)
     ades, fdes, fm = [], [], 0.0
     per_batch = max(VAL_BATCH // samples, 1)
     for start in range(0, len(windows), per_batch):
         rows = torch.arange(start, min(start + per_batch, len(windows)))
-        memory = expert.encode_context(ctx[rows])
+        memory = expert.encode_context(contexts[rows].to(device))
         actions = best_of(expert, memory, noise[rows], steps=steps)  # [b, S, 64, 2]
         pred = actions_to_trajectory(actions, windows.v0[rows, None], check_finite=False)
         gt = windows.future[rows, None].expand_as(pred)
@@ -393,7 +400,7 @@ def _fingerprint(
     }
     h.update(json.dumps(payload, sort_keys=True).encode())
     for t in (train.actions, val.actions, train.v0, val.v0):
-        h.update(t.contiguous().numpy().tobytes())
+        h.update(t.cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
 
 
@@ -416,7 +423,7 @@ def _save_last(
     groups = opt_state["param_groups"]
     weights = work_dir / f"{LAST}.safetensors"
     tmp = weights.with_suffix(".tmp")
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
+    save_file({k: v.cpu().contiguous() for k, v in tensors.items()}, str(tmp))
     tmp.replace(weights)
     (work_dir / f"{LAST}.json.tmp").write_text(json.dumps({**meta, "param_groups": groups}) + "\n")
     (work_dir / f"{LAST}.json.tmp").replace(work_dir / f"{LAST}.json")
@@ -505,6 +512,8 @@ def train_expert(
     progress: bool = True,
     desc: str = "train",
     stop_after: int | None = None,
+    device: torch.device | str = "cpu",
+    amp: bool = False,
 ) -> TrainResult:
     """Train `expert` in place on `train` for cfg.steps updates, select on `val`, save to `out_dir`.
 
@@ -512,8 +521,10 @@ def train_expert(
     config; `fingerprint_extra` adds anything else that must match to resume (e.g. data hashes).
     `log(metrics, step)` receives {"train/fm_loss", "train/lr", "train/grad_norm"} every step and
     {"val/ade@6.4s", ...} at each validation. `stop_after` ends the call after that many steps
-    (simulates an interruption; the run can be resumed). Returns the TrainResult; the selected
-    weights end up in the expert and in ``out_dir/model.safetensors``.
+    (simulates an interruption; the run can be resumed). `device` is where it trains (the expert,
+    the windows and their contexts move there; every random draw stays on the CPU, truckvla/device.py),
+    `amp` its bf16 autocast on CUDA. Returns the TrainResult; the selected weights end up in the expert
+    (on `device`) and in ``out_dir/model.safetensors``.
     """
     if len(train) == 0:
         raise ValueError("the training set is empty")
@@ -521,7 +532,7 @@ def train_expert(
     work_dir = Path(work_dir) if work_dir is not None else out_dir / "checkpoint"
     with torch_threads(cfg.threads):
         return _train(expert, train, val, contexts, cfg, out_dir, work_dir, init, fingerprint_extra,
-                      meta or {}, log, progress, desc, stop_after)
+                      meta or {}, log, progress, desc, stop_after, torch.device(device), amp)
 
 
 def _train(
@@ -539,6 +550,8 @@ def _train(
     progress,
     desc,
     stop_after,
+    device,
+    amp,
 ) -> TrainResult:
     t_call = time.perf_counter()
     if contexts.n_tokens <= 0 or contexts.dim != expert.context_dim:
@@ -548,9 +561,11 @@ def _train(
         )
     init_fp = state_fingerprint(expert.state_dict())
     fingerprint = _fingerprint(expert, cfg, train, val, f"{init}:{init_fp}", fingerprint_extra)
+    expert.to(device)
+    train, val = train.to(device), val.to(device)
     opt = _optimizer(expert, cfg)
-    train_ctx = Preloaded(contexts, train.window_ids)
-    val_ctx = Preloaded(contexts, val.window_ids)
+    train_ctx = Preloaded(contexts, train.window_ids, device=device)
+    val_ctx = Preloaded(contexts, val.window_ids, device=device)
     stream = _BatchStream(len(train), cfg.batch_size, cfg.seed)
 
     resumed = _load_last(work_dir, expert, opt, fingerprint)
@@ -602,9 +617,10 @@ def _train(
             rows = stream(step)
             gen = step_generator(cfg.seed, step)
             lr = apply_lr(opt, cfg, step)
-            loss = cfm_loss(
-                expert, train.actions[rows], train_ctx[rows], generator=gen, schedule=cfg.tau_schedule
-            )
+            with autocast(device, amp):
+                loss = cfm_loss(
+                    expert, train.actions[rows], train_ctx[rows], generator=gen, schedule=cfg.tau_schedule
+                )
             bad, grad_norm = optimizer_step(opt, list(expert.parameters()), loss, cfg.grad_clip)
             if bad is not None:
                 ids = [train.window_ids[i] for i in rows.tolist()]

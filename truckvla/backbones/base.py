@@ -87,6 +87,7 @@ class FrozenBackbone(ABC):
     n_tokens: int
     dim: int
     input_size: tuple[int, int]  # (H, W) the images must have
+    device: torch.device = torch.device("cpu")  # where encode runs (see `to`)
 
     @abstractmethod
     def config(self) -> dict[str, Any]:
@@ -100,6 +101,12 @@ class FrozenBackbone(ABC):
     def _encode(self, images: Tensor, history: Tensor) -> Tensor:
         """uint8 [B, 16, H, W, 3] and float [B, 16, 3] -> float32 [B, n_tokens, dim]."""
 
+    def to(self, device: torch.device | str) -> FrozenBackbone:
+        """Encode on `device`: the inputs move there and the tokens come back to the CPU. The id does not
+        change (a GPU's tokens equal the CPU's to float tolerance, below the cache's fp16)."""
+        self.device = torch.device(device)  # subclasses also move their network and fixed tensors
+        return self
+
     @property
     def backbone_id(self) -> str:
         return f"{self.name}-{config_hash(self.config())}"
@@ -107,8 +114,8 @@ class FrozenBackbone(ABC):
     def encode(self, images: np.ndarray | Tensor, history: np.ndarray | Tensor) -> Tensor:
         """Context tokens of B windows: float32 [B, n_tokens, dim] (see the module docstring)."""
         global _forward_calls
-        images = torch.as_tensor(images)
-        history = torch.as_tensor(history, dtype=torch.float32)
+        images = torch.as_tensor(images).to(self.device)
+        history = torch.as_tensor(history, dtype=torch.float32).to(self.device)
         h, w = self.input_size
         if images.dtype != torch.uint8 or images.shape[1:] != (N_IMAGES, h, w, 3):
             raise ValueError(f"{self.name}: images must be uint8 [B, {N_IMAGES}, {h}, {w}, 3], "
@@ -122,7 +129,7 @@ class FrozenBackbone(ABC):
         with torch.inference_mode():
             z = self._encode(images, history)
         assert z.shape == (images.shape[0], self.n_tokens, self.dim) and z.dtype == torch.float32
-        return z
+        return z.cpu()
 
     def describe(self) -> dict[str, Any]:
         """What the cache records about this backbone (backbone.json)."""
@@ -212,6 +219,7 @@ def history_tokens(history: Tensor, dim: int) -> Tensor:
     """
     if dim % 32 or dim < 64:
         raise ValueError(f"history_tokens: dim must be a multiple of 32 and >= 64, got {dim}")
+    device, history = history.device, history.cpu()  # in float64 on the CPU: the same bits on every device
     b = history.shape[0]
     q = history_features(history).to(torch.float64) / torch.tensor(HISTORY_SCALES, dtype=torch.float64)
     step = sinusoid(torch.arange(N_HISTORY, dtype=torch.float64), dim // 4 - 4).to(torch.float64)
@@ -221,4 +229,4 @@ def history_tokens(history: Tensor, dim: int) -> Tensor:
     fourier = torch.stack([angle.sin(), angle.cos()], dim=-1).flatten(-3)  # [B, 16, 4 * F * 2]
     out = torch.cat([q, step.expand(b, -1, -1), fourier], dim=-1)
     assert out.shape[-1] == dim
-    return out.to(torch.float32)
+    return out.to(device, torch.float32)

@@ -177,14 +177,16 @@ class EfficientNetLite0(FrozenBackbone):
         self.n_image_tokens = N_IMAGES * grid * grid
         self.n_tokens = self.n_image_tokens + N_HISTORY
 
-    # The network and the fixed matrices are built on first use: the id, config and layout are cheap.
+    # The network and the fixed matrices are built on first use, on self.device: the id, config and
+    # layout are cheap.
     @cached_property
     def features(self) -> Lite0Features:
-        return Lite0Features(load_lite0(self.input_size)).to(memory_format=torch.channels_last)
+        net = Lite0Features(load_lite0(self.input_size))
+        return net.to(self.device, memory_format=torch.channels_last)
 
     @cached_property
     def projection(self) -> Tensor:
-        return orthogonal_projection(FEATURES, self.dim, self.seed) * FEATURE_SCALE
+        return (orthogonal_projection(FEATURES, self.dim, self.seed) * FEATURE_SCALE).to(self.device)
 
     @cached_property
     def positions(self) -> Tensor:
@@ -192,7 +194,14 @@ class EfficientNetLite0(FrozenBackbone):
         cam, frame, row, col = torch.meshgrid(torch.arange(N_CAMERAS), torch.arange(N_FRAMES),
                                               torch.arange(g), torch.arange(g), indexing="ij")
         parts = [sinusoid(index.flatten().double(), q, POSITION_BASE) for index in (cam, frame, row, col)]
-        return torch.cat(parts, dim=-1)  # [16 g^2, d]
+        return torch.cat(parts, dim=-1).to(self.device)  # [16 g^2, d]
+
+    def to(self, device: torch.device | str) -> EfficientNetLite0:
+        super().to(device)
+        for name in ("features", "projection", "positions"):  # those already built
+            if name in self.__dict__:
+                self.__dict__[name] = self.__dict__[name].to(self.device)
+        return self
 
     def config(self) -> dict[str, Any]:
         """What the output depends on. Changing the image-token code here means bumping LAYOUT_VERSION;
