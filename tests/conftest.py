@@ -1,8 +1,25 @@
-"""Shared fixtures. Creating a fresh MLflow sqlite store takes seconds, so the session shares one."""
+"""Shared fixtures, each made once per session.
+
+* `mlflow_store`: a sqlite MLflow store (creating one takes seconds) for tests that track their own runs.
+* `prefect_harness`: Prefect's test harness (a temporary ephemeral API and database).
+* `smoke_study`: the smoke study, made once in a fresh copy of the repository by the study flow on a
+  real 2-worker Dask LocalCluster (each stage a `dvc repro --single-item`, so the tree is the one
+  `dvc repro` leaves). Every end-to-end test (DVC pipeline, study flow, MLflow UI, retraining) asserts
+  its own behaviour on it; a test that changes anything works on `smoke_study.copy(...)`.
+* `smoke_workspace`: one such copy for the stage tests, which run stages in-process in it (or in
+  copies of it) and read the study's MLflow runs from its store (experiment SMOKE_EXPERIMENT).
+"""
 
 from __future__ import annotations
 
+import shutil
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
 import pytest
+from pipeline_helpers import repo_copy
 
 
 @pytest.fixture(scope="session")
@@ -28,76 +45,66 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
-SMOKE_SFT_EXPERIMENT = "test-sft-stage"  # the MLflow experiment of the shared workspace's base + sft runs
-
-
 @pytest.fixture(scope="session")
-def smoke_data_workspace(tmp_path_factory):
-    """A stage working directory holding the smoke profile's windows, splits and context cache, made
-    once per session by the real stages in-process (synth -> ingest -> split -> embed). Tests that
-    change files work on copies."""
-    from pathlib import Path
+def prefect_harness(tmp_path_factory):
+    from prefect.testing.utilities import prefect_test_harness
 
-    import yaml
-
-    import stages.embed
-    import stages.ingest
-    import stages.split
-    import stages.synth
-
-    repo = Path(__file__).resolve().parents[1]
-    root = tmp_path_factory.mktemp("smoke")
-    raw = yaml.safe_load((repo / "params.yaml").read_text())
-    raw["profile"] = "smoke"
-    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(root)
-        for stage in (stages.synth, stages.ingest, stages.split, stages.embed):
-            stage.main()
-    return root
+        mp.setenv("PREFECT_HOME", str(tmp_path_factory.mktemp("prefect-home")))
+        mp.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+        mp.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+        with prefect_test_harness(server_startup_timeout=120):
+            yield
+
+
+@dataclass(frozen=True)
+class SmokeStudy:
+    root: Path  # the study's repository; no test changes it (they change copies)
+    seconds: float  # the flow's wall time
+    result: dict  # what the flow returned: {"stages", "seconds", "decision"}
+
+    def copy(self, dest: Path) -> Path:
+        """The study at `dest`: the repository, its DVC cache and its MLflow store, whose runs' and
+        models' artifact locations are moved to the copy's own mlruns (so the copy never writes into
+        the shared study)."""
+        shutil.copytree(self.root, dest, symlinks=True)
+        _move_mlflow_paths(dest / "mlflow.db", str(self.root), str(dest))
+        return dest
+
+
+def _move_mlflow_paths(db: Path, old: str, new: str) -> None:
+    """Rewrite every text value of the sqlite store that names a path under `old` to `new`."""
+    with sqlite3.connect(db) as con:
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        for table in tables:
+            for _, column, kind, *_ in con.execute(f'PRAGMA table_info("{table}")').fetchall():
+                if any(t in kind.upper() for t in ("CHAR", "TEXT", "CLOB")):
+                    con.execute(f'UPDATE "{table}" SET "{column}" = REPLACE("{column}", ?, ?) '
+                                f'WHERE "{column}" LIKE ?', (old, new, f"%{old}%"))
 
 
 @pytest.fixture(scope="session")
-def smoke_sft_workspace(smoke_data_workspace, mlflow_store):
-    """The smoke data workspace with Base and the three SFT experts trained by the base and sft stages
-    (once per session; MLflow runs in the session store, experiment SMOKE_SFT_EXPERIMENT)."""
-    import time
+def smoke_study(tmp_path_factory, prefect_harness) -> SmokeStudy:
+    from pipeline.flows import study, study_params, task_runner
 
-    import stages.base
-    import stages.sft
-
-    root = smoke_data_workspace
+    root = repo_copy(tmp_path_factory.mktemp("smoke-study") / "repo")
     with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(root)
-        mp.setenv("MLFLOW_TRACKING_URI", mlflow_store)
-        mp.setenv("MLFLOW_EXPERIMENT_NAME", SMOKE_SFT_EXPERIMENT)
+        # The stages log to the study's own sqlite store, <root>/mlflow.db.
+        mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+        mp.delenv("MLFLOW_EXPERIMENT_NAME", raising=False)
+        cfg = study_params(root).orchestration
+        runner = task_runner(cfg, "dask")  # a real LocalCluster of dask.n_workers (2) processes
+        assert cfg.dask.n_workers == 2 and not cfg.dask.address
         start = time.perf_counter()
-        stages.base.main()
-        stages.sft.main()
-        print(f"base + sft on the smoke profile: {time.perf_counter() - start:.1f} s")
-    return root
-
-
-SMOKE_FVS_EXPERIMENT = "test-fvs-stage"  # the MLflow experiment of the shared workspace's four fvs runs
+        result = study.with_options(task_runner=runner)(root=str(root))
+        seconds = time.perf_counter() - start
+    print(f"smoke study: study flow (Dask, 2 workers) {seconds:.1f} s")
+    return SmokeStudy(root, seconds, result)
 
 
 @pytest.fixture(scope="session")
-def smoke_fvs_workspace(smoke_sft_workspace, mlflow_store):
-    """The smoke SFT workspace plus the fvs stage's four models (once per session): every model the
-    eval stage reads. Returns (root, the fvs stage's stdout)."""
-    import contextlib
-    import io
-    import time
-
-    import stages.fvs
-
-    root = smoke_sft_workspace
-    out = io.StringIO()
-    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
-        mp.chdir(root)
-        mp.setenv("MLFLOW_TRACKING_URI", mlflow_store)
-        mp.setenv("MLFLOW_EXPERIMENT_NAME", SMOKE_FVS_EXPERIMENT)
-        start = time.perf_counter()
-        stages.fvs.main()
-    print(out.getvalue(), f"fvs stage on the smoke profile: {time.perf_counter() - start:.1f} s")
-    return root, out.getvalue()
+def smoke_workspace(smoke_study, tmp_path_factory) -> Path:
+    """A copy of the smoke study for the stage tests: params.yaml, data/ (raw logs, windows, splits,
+    context cache, every model, eval, sweep, report, the flow's stage logs in data/logs) and the MLflow
+    store with the stages' runs. Tests that change files work on copies of it."""
+    return smoke_study.copy(tmp_path_factory.mktemp("smoke-workspace") / "repo")

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+SMOKE_EXPERIMENT = "truckvla-smoke"  # stages.tracking.experiment_name("smoke"): the smoke study's runs
 
 
 def sh(args, cwd, check=True, **kw) -> subprocess.CompletedProcess:
@@ -37,6 +38,22 @@ def repo_copy(root: Path, profile: str = "smoke") -> Path:
     sh(["git", "add", "-A"], root)
     sh(["git", "-c", "user.email=ci@truckvla", "-c", "user.name=ci", "commit", "-qm", "clone"], root)
     return root
+
+
+def study_store(root: Path) -> str:
+    """The tracking URI of a study's own MLflow store, <root>/mlflow.db."""
+    return f"sqlite:///{Path(root).resolve()}/mlflow.db"
+
+
+def study_runs(root: Path, *stages: str) -> list:
+    """The runs of the study at `root` (its own store, experiment SMOKE_EXPERIMENT) tagged with one of
+    `stages`, and the client that read them."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=study_store(root))
+    experiment = client.get_experiment_by_name(SMOKE_EXPERIMENT)
+    runs = client.search_runs([experiment.experiment_id], max_results=5000)
+    return [r for r in runs if r.data.tags.get("stage") in stages], client
 
 
 def free_port() -> int:

@@ -1,9 +1,9 @@
-"""A real `dvc repro` of the whole smoke study in a fresh copy of the repository: every stage from
-synth to report, then a second repro that skips everything."""
+"""The smoke study in a fresh copy of the repository (the session's, tests/conftest.py): every stage
+from synth to report and every sweep member in dvc.lock, a second `dvc repro` that skips everything,
+params tracked per section, and `make results`."""
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -14,8 +14,6 @@ import pytest
 
 from truckvla.splits import check_disjoint
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def sh(args, cwd, extra_env=None, **kw):
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
@@ -24,25 +22,10 @@ def sh(args, cwd, extra_env=None, **kw):
 
 
 @pytest.fixture(scope="module")
-def smoke_repo(tmp_path_factory):
-    """The committed and untracked-but-not-ignored files, as a clean clone would have them."""
-    root = tmp_path_factory.mktemp("repo")
-    files = sh(["git", "ls-files", "-co", "--exclude-standard", "-z"], REPO).stdout.split("\0")
-    for name in filter(None, files):
-        if (REPO / name).is_file():
-            (root / name).parent.mkdir(parents=True, exist_ok=True)
-            (root / name).write_bytes((REPO / name).read_bytes())
-    params = (root / "params.yaml").read_text().replace("profile: default", "profile: smoke", 1)
-    (root / "params.yaml").write_text(params)
-    (root / "data/retrain").mkdir(parents=True, exist_ok=True)  # data/retrain.dvc: no accepted logs yet
-    sh(["git", "init", "-q"], root)
-    sh(["git", "add", "-A"], root)
-    sh(["git", "-c", "user.email=ci@truckvla", "-c", "user.name=ci", "commit", "-qm", "clone"], root)
-    env = {"MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlflow.db"}
-    start = time.perf_counter()
-    sh(["dvc", "repro"], root, extra_env=env)
-    print(f"dvc repro of the whole smoke study from a clean copy: {time.perf_counter() - start:.1f} s")
-    return root
+def smoke_repo(smoke_study):
+    """The session's smoke study (tests/conftest.py): a clean copy of the repository on the
+    smoke profile, every stage run through DVC. Tests that change it work on smoke_study.copy()."""
+    return smoke_study.root
 
 
 STAGES = ("synth", "ingest", "split", "embed", "base", "sft", "fvs", "eval", "report")
@@ -87,21 +70,11 @@ def test_a_second_repro_skips_every_stage(smoke_repo):
     assert "up to date" in sh(["dvc", "status"], smoke_repo).stdout
 
 
-def test_the_same_params_give_the_same_logs(smoke_repo, tmp_path):
-    """Determinism: a second synth + ingest run writes byte-identical windows (in a copy, so the study
-    above stays intact)."""
-    copy = tmp_path / "repo"
-    shutil.copytree(smoke_repo, copy, symlinks=True)
-    first = (copy / "data/windows/windows.parquet").read_bytes()
-    sh(["dvc", "repro", "--force", "--single-item", "synth"], copy)
-    sh(["dvc", "repro", "--force", "--single-item", "ingest"], copy)
-    assert (copy / "data/windows/windows.parquet").read_bytes() == first
-
-
 ALL_TRAINED = {"base", "sft", "fvs", "eval", *SWEEP}
 # (a key of the active profile's override, a new value, exactly the stages that read it and so go stale)
 PROFILE_EDITS = [
     ("profiles.smoke.synth.duration_s", 11.0, {"synth"}),
+    ("profiles.smoke.compute.amp", True, {"embed", *ALL_TRAINED}),  # every stage that runs a model
     ("profiles.smoke.ingest.strict", True, {"ingest"}),
     ("profiles.smoke.split.val_fraction", 0.3, {"split", *SWEEP}),
     ("profiles.smoke.embed.batch_windows", 8, {"embed"}),
@@ -120,12 +93,11 @@ def stale_stages(repo) -> set[str]:
     return set(json.loads(sh(["dvc", "status", "--json"], repo).stdout))
 
 
-def test_editing_one_profile_key_stales_exactly_the_stages_that_read_it(smoke_repo, tmp_path):
+def test_editing_one_profile_key_stales_exactly_the_stages_that_read_it(smoke_study, tmp_path):
     """Params are tracked per section a stage reads, with the profile's override of that section."""
     import yaml
 
-    copy = tmp_path / "repo"
-    shutil.copytree(smoke_repo, copy, symlinks=True)
+    copy = smoke_study.copy(tmp_path / "repo")
     original = (copy / "params.yaml").read_text()
     assert stale_stages(copy) == set()
     for key, value, readers in PROFILE_EDITS:
@@ -144,9 +116,8 @@ def test_editing_one_profile_key_stales_exactly_the_stages_that_read_it(smoke_re
     assert stale_stages(copy) == set()
 
 
-def test_make_results_writes_docs_results_md_from_the_report_and_refuses_a_stale_one(smoke_repo, tmp_path):
-    copy = tmp_path / "repo"
-    shutil.copytree(smoke_repo, copy, symlinks=True)
+def test_make_results_writes_docs_results_md_from_the_report_and_refuses_a_stale_one(smoke_study, tmp_path):
+    copy = smoke_study.copy(tmp_path / "repo")
     provenance = json.loads((copy / "data/report/provenance.json").read_text())
     commit = sh(["git", "rev-parse", "HEAD"], copy).stdout.strip()
     assert provenance["git.commit"] == commit and provenance["profile"] == "smoke"

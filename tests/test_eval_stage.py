@@ -1,6 +1,7 @@
-"""The eval, sweep and report stages on the smoke profile's real models (run in-process in a copy of
-the session's smoke workspace): every metrics cell, the balanced test set, the sweep member's MLflow
-nesting, and a report whose numbers follow metrics.json."""
+"""The eval, sweep and report stages on the smoke profile's real models: their outputs and MLflow runs in
+the session's smoke study (tests/conftest.py), and the stages run in-process in copies of it: every
+metrics cell, the balanced test set, the sweep members' MLflow nesting, and a report whose numbers
+follow metrics.json."""
 
 from __future__ import annotations
 
@@ -14,27 +15,20 @@ import sys
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from mlflow.tracking import MlflowClient
+from pipeline_helpers import study_runs
 
 import stages.eval
 import stages.fvs
 import stages.report
 import stages.runs
-import stages.sweep
+from pipeline.dvc import log_path
 from stages.catalog import model
 from stages.common import StageError
 from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
-EXPERIMENT = "test-eval-stage"
+EXPERIMENT = "test-eval-stage"  # the runs of this file's own stage calls
 PARTS = ("data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
-MEMBERS = (
-    ("targeted", 2, 0),
-    ("general", 2, 0),
-    ("targeted", 10, 0),
-    ("general", 10, 0),
-    ("general", 100, 1),
-)
 
 
 def copy_workspace(src, dst, skip=()):
@@ -64,16 +58,12 @@ def run_stage(root, monkeypatch, mlflow_store, main, argv=("stage",)):
 
 
 @pytest.fixture(scope="module")
-def study(smoke_fvs_workspace, tmp_path_factory, mlflow_store):
-    """eval, five sweep members (one skipped: budget 100 is not in the smoke profile) and report."""
-    root = tmp_path_factory.mktemp("study")
-    copy_workspace(smoke_fvs_workspace[0], root)
-    with pytest.MonkeyPatch.context() as mp:
-        logs = {"eval": run_stage(root, mp, mlflow_store, stages.eval.main)}
-        for source, budget, draw in MEMBERS:
-            argv = ("sweep", source, str(budget), str(draw))
-            logs[argv] = run_stage(root, mp, mlflow_store, stages.sweep.main, argv)
-        logs["report"] = run_stage(root, mp, mlflow_store, stages.report.main)
+def study(smoke_workspace):
+    """The smoke study: its eval, its 24 sweep members (those of budgets 100 and 200 skipped: not in the
+    smoke profile) and its report, with the flow's log of each stage."""
+    root = smoke_workspace
+    log_dir = load_params(root / "params.yaml").orchestration.log_dir
+    logs = {stage: log_path(root, log_dir, stage).read_text() for stage in ("eval", "report")}
     return root, logs
 
 
@@ -145,13 +135,13 @@ def test_a_missing_model_or_cache_names_the_stage(study, tmp_path, monkeypatch, 
         run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
 
 
-def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study, mlflow_store):
-    root, logs = study
-    client = MlflowClient(tracking_uri=mlflow_store)
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    runs = client.search_runs([exp.experiment_id], "tags.stage = 'sweep'")
-    parents = client.search_runs([exp.experiment_id], "tags.stage = 'sweep-parent'")
-    assert len(parents) == 1 and len(runs) == 4
+def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study):
+    root, _ = study
+    p = load_params(root / "params.yaml")
+    runs, _ = study_runs(root, "sweep")
+    parents, _ = study_runs(root, "sweep-parent")
+    trained = len(p.split.sources) * len(p.split.budgets) * p.split.draws  # smoke: budgets 2 and 10
+    assert len(parents) == 1 and len(runs) == trained == 12
     assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {parents[0].info.run_id}
     for r in runs:
         assert "test/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
@@ -293,11 +283,9 @@ def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_diff
         assert float((written[name] - one).abs().max()) > 1e-4, name
 
 
-def test_the_report_is_logged_to_the_study_run(study, mlflow_store):
+def test_the_report_is_logged_to_the_study_run(study):
     root, logs = study
-    client = MlflowClient(tracking_uri=mlflow_store)
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    (run,) = client.search_runs([exp.experiment_id], "tags.stage = 'report'")[:1]
+    (run,), client = study_runs(root, "report")
     names = {a.path for a in client.list_artifacts(run.info.run_id, "report")}
     assert {"report/report.md", "report/table1.md", "report/data_sweep.png"} <= names
     assert "report: data/report/report.md" in logs["report"]

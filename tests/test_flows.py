@@ -16,8 +16,6 @@ from pipeline.flows import StudyFailed, study, task_runner
 from pipeline.registry import FVS_VARIANTS
 from truckvla.config import load_params
 
-pytest_plugins = ["pipeline_fixtures"]
-
 REPO = Path(__file__).resolve().parents[1]
 PY = "python"  # the stages' interpreter: pipeline.dvc puts this venv first on PATH
 
@@ -163,44 +161,50 @@ def without_hashes(entries: list[dict]) -> list[str]:
 
 @pytest.mark.slow
 def test_the_flow_runs_every_stage_and_fans_out_on_dask(smoke_study):
-    root = smoke_study.by_flow
+    root = smoke_study.root
     graph = stage_graph(root)
-    assert set(smoke_study.flow_result["stages"]) == set(graph.order)
+    assert set(smoke_study.result["stages"]) == set(graph.order)
+    assert all(r["ran"] for r in smoke_study.result["stages"].values())  # a fresh copy: everything ran
     assert set(lock(root)) == set(graph.order)
     for stage in graph.order:
         for out in lock(root)[stage].get("outs", []):
             assert (root / out["path"]).exists(), f"{stage}: {out['path']} missing"
-    for member in graph.independent_groups().get("sweep", ()):
+    sweep = graph.independent_groups()["sweep"]
+    for member in sweep:
         assert (root / "data/sweep" / member.split("@")[1] / "metrics.json").is_file()
-    print(f"smoke: dvc repro {smoke_study.dvc_s:.1f} s; "
-          f"study flow on 2 Dask workers {smoke_study.flow_s:.1f} s")
+    # The sweep fanned out: its members ran on both worker processes of the LocalCluster.
+    assert len({smoke_study.result["stages"][m]["worker"] for m in sweep}) == 2
+    print(f"smoke: study flow on 2 Dask workers {smoke_study.seconds:.1f} s")
 
 
 @pytest.mark.slow
-def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study):
-    by_flow, by_dvc = smoke_study.by_flow, smoke_study.by_dvc
-    flow_lock, dvc_lock = lock(by_flow), lock(by_dvc)
-    assert list(flow_lock) != [] and set(flow_lock) == set(dvc_lock)
-    for stage in dvc_lock:
+def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study, tmp_path):
+    """DVC takes the flow's dvc.lock as its own; a plain `dvc repro` of the data stages writes the same
+    lock entries, hashes included, and the same bytes; the flow over that tree then runs nothing."""
+    root = smoke_study.root
+    before = (root / "dvc.lock").read_bytes()
+    assert "Running stage" not in dvc("repro", cwd=root).stdout
+    assert "Data and pipelines are up to date" in dvc("status", cwd=root).stdout
+    assert (root / "dvc.lock").read_bytes() == before
+
+    copy = smoke_study.copy(tmp_path / "repo")
+    out = dvc("repro", "--force", "split", cwd=copy).stdout  # DVC's own walk: synth -> ingest -> split
+    assert all(f"Running stage '{s}'" in out for s in ("synth", "ingest", "split")), out
+    flow_lock, dvc_lock = lock(root), lock(copy)
+    for stage in ("synth", "ingest", "split"):
         a, b = flow_lock[stage], dvc_lock[stage]
-        assert a["cmd"] == b["cmd"] and a.get("params") == b.get("params"), stage
-        assert without_hashes(a.get("deps", [])) == without_hashes(b.get("deps", [])), stage
-        assert without_hashes(a.get("outs", [])) == without_hashes(b.get("outs", [])), stage
-        code = [d for d in b.get("deps", []) if not d["path"].startswith("data/")]
-        assert [d for d in a.get("deps", []) if not d["path"].startswith("data/")] == code, stage
-    # Deterministic outputs are the same bytes.
+        # the same command, params and inputs (hashes included: ingest's are synth's logs, byte for byte)
+        assert (a["cmd"], a.get("params"), a["deps"]) == (b["cmd"], b.get("params"), b["deps"]), stage
+        # the same outputs; synth's and ingest's directories hold their reports' timings, split's are equal
+        assert without_hashes(a["outs"]) == without_hashes(b["outs"]), stage
+    assert flow_lock["split"]["outs"] == dvc_lock["split"]["outs"]
     for path in ("data/windows/windows.parquet", "data/splits/manifest.json"):
-        assert (by_flow / path).read_bytes() == (by_dvc / path).read_bytes(), path
-    # DVC takes the flow's dvc.lock as its own: nothing is stale, `dvc repro` reruns nothing ...
-    before = (by_flow / "dvc.lock").read_bytes()
-    assert "Running stage" not in dvc("repro", cwd=by_flow).stdout
-    assert (by_flow / "dvc.lock").read_bytes() == before
-    # ... and the flow over the tree `dvc repro` made runs nothing and changes no byte of its lock.
-    before = (by_dvc / "dvc.lock").read_bytes()
-    cfg = load_params(by_dvc / "params.yaml").orchestration
-    out = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(by_dvc), record=False)
-    assert not any(r["ran"] for r in out["stages"].values())
-    assert (by_dvc / "dvc.lock").read_bytes() == before
+        assert (copy / path).read_bytes() == (root / path).read_bytes(), path
+    after_dvc = (copy / "dvc.lock").read_bytes()
+    cfg = load_params(copy / "params.yaml").orchestration
+    again = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(copy), record=False)
+    assert not any(r["ran"] for r in again["stages"].values())
+    assert (copy / "dvc.lock").read_bytes() == after_dvc
 
 
 @pytest.mark.slow
@@ -209,13 +213,13 @@ def test_the_study_registers_its_fvs_model_as_the_first_champion(smoke_study):
 
     from stages.tracking import tracking_uri
 
-    root = smoke_study.by_flow
+    root = smoke_study.root
     cfg = load_params(root / "params.yaml").orchestration.registry
     client = MlflowClient(tracking_uri=tracking_uri(root))
     champion = client.get_model_version_by_alias(cfg.model_name, cfg.alias)
     assert champion.tags["variant"] in ("fvs-mlp", "fvs-transformer")
-    assert smoke_study.flow_result["decision"] == champion.tags["champion.decision"]
-    assert "first version" in smoke_study.flow_result["decision"]
+    assert smoke_study.result["decision"] == champion.tags["champion.decision"]
+    assert "first version" in smoke_study.result["decision"]
     model_metrics = json.loads((root / "data/models" / champion.tags["variant"] / "metrics.json").read_text())
     assert champion.run_id == model_metrics["mlflow_run_id"]
     # Chosen on validation (the figure the fvs stage recorded with each model), never on test.

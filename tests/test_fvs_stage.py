@@ -1,7 +1,8 @@
 """Stage fvs on the smoke profile: the four Stage II models on the frozen sft-targeted expert.
 
-The workspace is the session's smoke workspace (tests/conftest.py: the real synth -> ... -> sft
-stages); the fvs stage runs in-process on a copy of its inputs, tracked in the session's MLflow store.
+The workspace is the session's smoke study (tests/conftest.py): the real stages, synth to fvs, made its
+data and models, and the fvs stage's output is the flow's log of it; its runs are in the study's MLflow
+store. Tests that run the stage themselves do so in-process on a copy of its inputs.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from mlflow.tracking import MlflowClient
+from pipeline_helpers import study_runs
 
 import stages.fvs
 import stages.runs
+from pipeline.dvc import log_path
 from stages.common import StageError
 from truckvla.config import ParamsError, load_params
 from truckvla.expert import load_expert
@@ -26,7 +28,6 @@ from truckvla.training import TensorContexts, validate
 
 REPO = Path(__file__).resolve().parents[1]
 FVS, FAR = ("fvs-mlp", "fvs-transformer"), ("far-mlp", "far-transformer")
-SMOKE_FVS_EXPERIMENT = "test-fvs-stage"  # = conftest.SMOKE_FVS_EXPERIMENT
 INPUTS = ("data/windows", "data/splits", "data/cache", "data/models/sft-targeted", "params.yaml")
 
 
@@ -36,8 +37,9 @@ def _copy_inputs(src, dst, parts=INPUTS):
 
 
 @pytest.fixture(scope="module")
-def fvs_workspace(smoke_fvs_workspace):
-    root, stdout = smoke_fvs_workspace
+def fvs_workspace(smoke_workspace):
+    root = smoke_workspace
+    stdout = log_path(root, load_params(root / "params.yaml").orchestration.log_dir, "fvs").read_text()
     metrics = {n: json.loads((root / "data/models" / n / "metrics.json").read_text()) for n in FVS + FAR}
     return root, metrics, stdout
 
@@ -112,12 +114,11 @@ def test_each_model_is_a_safetensors_checkpoint_that_reproduces_its_validation(f
     assert got["ade@6.4s"] == pytest.approx(metrics["fvs-transformer"]["val"]["ade@6.4s"], rel=1e-5)
 
 
-def test_every_model_is_an_mlflow_run_with_params_metrics_and_its_checkpoint(fvs_workspace, mlflow_store):
-    _, metrics, _ = fvs_workspace
-    client = MlflowClient(tracking_uri=mlflow_store)
-    exp = client.get_experiment_by_name(SMOKE_FVS_EXPERIMENT)
-    runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id])}
-    assert set(runs) == set(FVS + FAR)
+def test_every_model_is_an_mlflow_run_with_params_metrics_and_its_checkpoint(fvs_workspace):
+    root, metrics, _ = fvs_workspace
+    found, client = study_runs(root, "fvs")
+    runs = {r.info.run_name: r for r in found}
+    assert set(runs) == set(FVS + FAR) and len(found) == len(runs)
     for name, run in runs.items():
         assert run.info.status == "FINISHED" and run.info.run_id == metrics[name]["mlflow_run_id"]
         assert run.data.params["model"] == name and run.data.params["init"] == "sft-targeted"
@@ -131,8 +132,8 @@ def test_every_model_is_an_mlflow_run_with_params_metrics_and_its_checkpoint(fvs
         assert "model/model.safetensors" in artifacts and "model/config.json" in artifacts
 
 
-def test_a_missing_sft_checkpoint_names_the_stage_to_run(smoke_data_workspace, tmp_path, monkeypatch):
-    _copy_inputs(smoke_data_workspace, tmp_path, ("data/windows", "data/splits", "data/cache", "params.yaml"))
+def test_a_missing_sft_checkpoint_names_the_stage_to_run(smoke_workspace, tmp_path, monkeypatch):
+    _copy_inputs(smoke_workspace, tmp_path, ("data/windows", "data/splits", "data/cache", "params.yaml"))
     monkeypatch.chdir(tmp_path)
     with pytest.raises(StageError, match=r"sft-targeted/model.safetensors not found: .*\(dvc repro sft\)"):
         stages.fvs.main()

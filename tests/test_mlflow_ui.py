@@ -14,8 +14,6 @@ from pipeline_helpers import free_port, spawn, stop, wait_for_http
 from stages.tracking import experiment_name, tracking_uri
 from truckvla.config import load_params
 
-pytest_plugins = ["pipeline_fixtures"]
-
 
 def get(endpoint: str, **query) -> dict:
     with urllib.request.urlopen(f"{endpoint}?{urllib.parse.urlencode(query)}", timeout=30) as response:
@@ -31,7 +29,7 @@ def post(endpoint: str, body: dict) -> dict:
 
 @pytest.mark.slow
 def test_the_mlflow_ui_serves_the_study_runs_metrics_champion_and_report(smoke_study, tmp_path):
-    root = smoke_study.by_flow
+    root = smoke_study.root
     params = load_params(root / "params.yaml")
     port = free_port()
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
@@ -61,7 +59,7 @@ def test_the_mlflow_ui_serves_the_study_runs_metrics_champion_and_report(smoke_s
         study_metrics = {m["key"]: m["value"] for m in study["data"]["metrics"]}
         assert study_metrics["study_s"] > 0 and any(k.startswith("stage_s/") for k in study_metrics)
         tags = {t["key"]: t["value"] for t in study["data"]["tags"]}
-        assert tags["champion.decision"] == smoke_study.flow_result["decision"]
+        assert tags["champion.decision"] == smoke_study.result["decision"]
         listed = get(f"{api}/artifacts/list", run_id=study["info"]["run_id"])
         assert "dvc.lock" in {f["path"] for f in listed["files"]}
         if (root / "data/report/report.md").is_file():

@@ -56,9 +56,9 @@ def read(root, path):
 
 
 @pytest.fixture(scope="module")
-def both(smoke_fvs_workspace, tmp_path_factory, mlflow_store):
+def both(smoke_workspace, tmp_path_factory, mlflow_store):
     """The same models through the cache and online: eval, the fvs stage and one sweep member each."""
-    src = smoke_fvs_workspace[0]
+    src = smoke_workspace
     cached, online = tmp_path_factory.mktemp("cached"), tmp_path_factory.mktemp("online")
     copy(src, cached)
     copy(src, online)
@@ -107,9 +107,9 @@ def test_eval_online_matches_the_cached_path_for_every_method(both):
                     stat["mean"], abs=TOLERANCE_M), (method, metric)
 
 
-def test_fvs_and_a_sweep_member_validate_online_as_through_the_cache(both, smoke_fvs_workspace):
+def test_fvs_and_a_sweep_member_validate_online_as_through_the_cache(both, smoke_workspace):
     cached, online, _ = both
-    src = smoke_fvs_workspace[0]
+    src = smoke_workspace
     frozen_cached = read(src, "data/models/fvs-mlp/metrics.json")["sft_val"]["ade@6.4s"]
     frozen_online = read(online, "data/models/fvs-mlp/metrics.json")["sft_val"]["ade@6.4s"]
     assert frozen_online == pytest.approx(frozen_cached, abs=TOLERANCE_M)

@@ -16,8 +16,6 @@ from pipeline_helpers import dvc, free_port, repo_copy, sh, spawn, stop, wait_fo
 from pipeline.retrain import DEPLOYMENT, take_in_new_logs
 from truckvla.config import load_params
 
-pytest_plugins = ["pipeline_fixtures"]
-
 
 def new_log(path: Path, scenario_id: str, family: str, vehicle: str, params) -> Path:
     """A fresh scenario from the embedded world, written as a real MCAP log."""
@@ -58,11 +56,12 @@ def windows_of(root: Path, corpus: str):
 
 
 def test_new_logs_join_their_training_corpus_and_bad_ones_are_quarantined_with_the_reason(
-        smoke_data_workspace, tmp_path, prefect_harness):
+        smoke_workspace, tmp_path, prefect_harness):
     import stages.ingest
 
     root = tmp_path / "ws"
-    shutil.copytree(smoke_data_workspace, root)
+    shutil.copytree(smoke_workspace / "data", root / "data")
+    shutil.copy(smoke_workspace / "params.yaml", root / "params.yaml")
     expected = fill_drop_dir(root)
     test_windows = windows_of(root, "test")
     intake = take_in_new_logs(str(root))
@@ -145,13 +144,13 @@ def test_the_retraining_deployment_is_served_on_its_cron_schedule_by_a_prefect_s
 
 
 @pytest.mark.slow
-def test_retraining_on_new_logs_reruns_the_study_and_the_champion_moves_only_if_better(smoke_study):
+def test_retraining_on_new_logs_reruns_the_study_and_the_champion_moves_only_if_better(smoke_study, tmp_path):
     from mlflow.tracking import MlflowClient
 
     from pipeline.retrain import retrain
     from stages.tracking import tracking_uri
 
-    root = smoke_study.by_flow  # runs after the other tests of the flow's study (this file sorts last)
+    root = smoke_study.copy(tmp_path / "repo")
     params = load_params(root / "params.yaml")
     registry = params.orchestration.registry
     client = MlflowClient(tracking_uri=tracking_uri(root))

@@ -32,8 +32,8 @@ PER_CORPUS = {"car": 4, "targeted": 4, "general": 4, "test": 4}  # the first log
 
 
 @pytest.fixture(scope="module")
-def ros2_study(smoke_fvs_workspace, tmp_path_factory, mlflow_store):
-    src = smoke_fvs_workspace[0]
+def ros2_study(smoke_workspace, tmp_path_factory, mlflow_store):
+    src = smoke_workspace
     root = tmp_path_factory.mktemp("ros2-study")
     raw = yaml.safe_load((src / "params.yaml").read_text())
     for corpus, n in PER_CORPUS.items():

@@ -1,8 +1,9 @@
 """Stages base and sft on the smoke profile: Base from the car corpus, then the three truck SFT runs.
 
-The workspace is the smoke profile's real data made by the real stages, in-process: synth (world +
-cameras -> MCAP), ingest, split and embed (the frozen EfficientNet-Lite0 backbone -> context cache).
-Every training run is tracked in the session's MLflow store, which a test reads back with MlflowClient.
+The workspace is the session's smoke study (tests/conftest.py): the real stages made its data (synth:
+world + cameras -> MCAP, ingest, split, embed: the frozen EfficientNet-Lite0 backbone -> context cache)
+and trained its models. Every training run is tracked in the study's MLflow store, which a test reads
+back with MlflowClient.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from mlflow.tracking import MlflowClient
+from pipeline_helpers import study_runs
 
 import stages.base
 import stages.embed
@@ -28,22 +29,14 @@ from stages.common import StageError
 from truckvla.config import load_params
 
 REPO = Path(__file__).resolve().parents[1]
-EXPERIMENT = "test-sft-stage"  # = conftest.SMOKE_SFT_EXPERIMENT
+EXPERIMENT = "test-sft-stage"  # the runs of this file's own stage calls
 MODELS = (BASE.name, *(m.name for m in made_by("sft")))  # every model the base and sft stages train
 
 
 @pytest.fixture(scope="module")
-def smoke_workspace(smoke_data_workspace):
-    """A stage working directory holding the smoke profile's windows, splits and context cache (made
-    once per session in tests/conftest.py, shared with the fvs stage's tests)."""
-    return smoke_data_workspace
-
-
-@pytest.fixture(scope="module")
-def trained(smoke_sft_workspace):
-    """Base and the three SFT runs, trained in that workspace by the real stages (tests/conftest.py;
-    MLflow experiment EXPERIMENT of the session store)."""
-    root = smoke_sft_workspace
+def trained(smoke_workspace):
+    """Base and the SFT models, trained in the smoke study by the real base and sft stages."""
+    root = smoke_workspace
     return {name: json.loads((root / "data/models" / name / "metrics.json").read_text()) for name in MODELS}
 
 
@@ -86,11 +79,10 @@ def test_each_model_is_a_safetensors_checkpoint_with_its_config(trained, smoke_w
     assert not (root / "data/models/.work/base").exists()  # resumable checkpoints are cleaned up
 
 
-def test_every_model_is_an_mlflow_run_with_params_metrics_tags_and_its_checkpoint(trained, mlflow_store):
-    client = MlflowClient(tracking_uri=mlflow_store)
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id])}
-    assert set(runs) == set(trained)
+def test_every_model_is_an_mlflow_run_with_params_metrics_tags_and_its_checkpoint(trained, smoke_workspace):
+    found, client = study_runs(smoke_workspace, "base", "sft")
+    runs = {r.info.run_name: r for r in found}
+    assert set(runs) == set(trained) and len(found) == len(trained)
     for name, run in runs.items():
         assert run.info.status == "FINISHED" and run.info.run_id == trained[name]["mlflow_run_id"]
         assert run.data.params["model"] == name and run.data.params["train.steps"] == str(
