@@ -11,7 +11,10 @@ Targets on the 2-core laptop: >= 150 images/s, <= 64 KB per window; the whole `d
 (3,575 windows, 57,200 images) within 8 minutes and 4 GB (time it with
 `/usr/bin/time -v .venv/bin/dvc repro embed`).
 
-Run: .venv/bin/python bench/embed.py [--logs 24] [--windows DIR [--limit N]]
+`--device cuda` adds the stage on that GPU (one process) and its largest token difference from the CPU
+cache of the same windows.
+
+Run: .venv/bin/python bench/embed.py [--logs 24] [--windows DIR [--limit N]] [--device cuda]
      (DIR: an ingested data/windows, e.g. of the default profile; default: synthesize --logs logs)
 """
 
@@ -37,6 +40,7 @@ from truckvla.backbones import build_backbone
 from truckvla.backbones.efficientnet_lite import MEAN, STD, load_lite0
 from truckvla.cache import ContextCache, active_cache_dir
 from truckvla.config import load_params
+from truckvla.device import describe, torch_device
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.mcap_writer import write_drive_mcap
 from truckvla.world.scenarios import scenario_specs
@@ -166,7 +170,7 @@ class TreeRSS(threading.Thread):
         self.join()
 
 
-def stage(cfg, windows: Path, tmp: Path, n_windows: int) -> Path:
+def stage(cfg, windows: Path, tmp: Path, n_windows: int, device: torch.device) -> Path:
     print(f"\nembed stage end to end, {n_windows} windows ({16 * n_windows} images), "
           f"{cfg.batch_windows} windows/task:")
     for n_workers in (2, 1):
@@ -181,6 +185,15 @@ def stage(cfg, windows: Path, tmp: Path, n_windows: int) -> Path:
     again = embed(cfg, windows, tmp / "cache-2")
     print(f"  re-run with nothing new: {again['embedded']} embedded, {again['backbone_calls']} backbone "
           f"calls, {again['seconds']:.1f} s")
+    if device.type == "cuda":
+        r = embed(cfg, windows, tmp / "cache-gpu", device=device)
+        cpu = ContextCache(active_cache_dir(tmp / "cache-2"))
+        gpu = ContextCache(active_cache_dir(tmp / "cache-gpu"))
+        ids = sorted(cpu.window_ids)
+        diff = float((cpu.get(ids).float() - gpu.get(ids).float()).abs().max())
+        print(f"  {describe(device)}, 1 process: {r['images_per_s']:7.1f} images/s  "
+              f"{r['windows_per_s']:6.2f} windows/s (stage wall {r['seconds']:.1f} s); "
+              f"largest token difference from the CPU cache {diff:.2e} (fp16 tokens)")
     return active_cache_dir(tmp / "cache-2")
 
 
@@ -211,7 +224,9 @@ def main() -> None:
     parser.add_argument("--logs", type=int, default=24, help="synthetic 12 s logs (5 windows each)")
     parser.add_argument("--windows", type=Path, help="an ingested data/windows to read instead")
     parser.add_argument("--limit", type=int, default=200, help="windows taken from --windows")
+    parser.add_argument("--device", default="cpu", help="also embed on this device (compute.device)")
     args = parser.parse_args()
+    device = torch_device(args.device)
     cfg = load_params(REPO / "params.yaml").embed
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -224,7 +239,7 @@ def main() -> None:
         print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (other work on the machine "
               "lowers the wall-clock rates; the per-CPU-second rates are what this code costs)")
         backbone_routes(images, history)
-        cache_report(stage(cfg, windows, tmp, len(ids)), ids)
+        cache_report(stage(cfg, windows, tmp, len(ids), device), ids)
         print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
 

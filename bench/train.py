@@ -11,7 +11,10 @@ measured fp32 matmul peak at the same thread count, one validation pass, and the
 Every figure is the best of `--rounds` interleaved rounds, so a machine shared with other work
 still gives its unloaded numbers as long as it has some quiet seconds.
 
+`--device cuda` (and `--amp`) times the same loop on a GPU against that GPU's fp32 matmul peak.
+
 Run: .venv/bin/python bench/train.py [--steps 20] [--rounds 5] [--threads N] [--batch N] [--sizes]
+                                     [--device cpu|cuda|cuda:N] [--amp]
 """
 
 from __future__ import annotations
@@ -28,20 +31,24 @@ import torch
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import ExpertConfig, load_params
 from truckvla.datasets import window_set_from_rows
+from truckvla.device import describe, torch_device
 from truckvla.expert import ActionExpert
 from truckvla.training import TensorContexts, train_expert, validate
 
 TARGET_SHARE = 0.40
 
 
-def matmul_rate(size: int, seconds: float = 0.4) -> float:
+def matmul_rate(size: int, seconds: float = 0.4, device: torch.device | str = "cpu") -> float:
     """fp32 GEMM GFLOP/s of one square size."""
-    a, b = torch.randn(size, size), torch.randn(size, size)
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
     a @ b
+    sync()
     reps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         a @ b
         reps += 1
+    sync()
     return 2 * size**3 * reps / (time.perf_counter() - start) / 1e9
 
 
@@ -69,7 +76,8 @@ def synthetic(n: int, n_tokens: int, dim: int, seed: int = 0):
     return windows, TensorContexts(windows.window_ids, torch.randn(n, n_tokens, dim, generator=g))
 
 
-def seconds_per_step(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int) -> float:
+def seconds_per_step(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int, device="cpu",
+                     amp: bool = False) -> float:
     """One timing round: `steps` updates of the real loop (validation excluded: TrainResult.train_s)."""
     torch.manual_seed(0)
     expert = ActionExpert(cfg, contexts.dim)
@@ -81,7 +89,8 @@ def seconds_per_step(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int
         windows.subset(range(len(windows) - 8, len(windows))),
     )
     with tempfile.TemporaryDirectory() as tmp:
-        result = train_expert(expert, train, val, contexts, run_cfg, tmp + "/r", progress=False)
+        result = train_expert(expert, train, val, contexts, run_cfg, tmp + "/r", progress=False,
+                              device=device, amp=amp)
     return result.train_s / steps
 
 
@@ -94,7 +103,10 @@ def main() -> None:
     )
     ap.add_argument("--batch", type=int, default=0, help="0 = the default profile's sft.train.batch_size")
     ap.add_argument("--sizes", action="store_true", help="also time other expert sizes")
+    ap.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N (compute.device)")
+    ap.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA (compute.amp)")
     args = ap.parse_args()
+    device = torch_device(args.device)
 
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml", profile="default")
     train_cfg = params.sft.train
@@ -117,14 +129,16 @@ def main() -> None:
         ]
     best = [float("inf")] * len(configs)
     peak = 0.0
-    seconds_per_step(configs[0], train_cfg, windows, contexts, 3)  # warm-up
+    seconds_per_step(configs[0], train_cfg, windows, contexts, 3, device, args.amp)  # warm-up
     for _ in range(args.rounds):
-        peak = max([peak] + [matmul_rate(s) for s in (512, 1024, 2048)])
+        peak = max([peak] + [matmul_rate(s, device=device) for s in (512, 1024, 2048)])
         for i, cfg in enumerate(configs):
-            best[i] = min(best[i], seconds_per_step(cfg, train_cfg, windows, contexts, args.steps))
+            best[i] = min(best[i], seconds_per_step(cfg, train_cfg, windows, contexts, args.steps, device,
+                                                    args.amp))
 
     print(
-        f"torch {torch.__version__}, threads={threads}, context {n_tokens} tokens x {dim}, float32, "
+        f"torch {torch.__version__}, device {describe(device)}, threads={threads}, context {n_tokens} "
+        f"tokens x {dim}, {'bf16 autocast' if args.amp and device.type == 'cuda' else 'float32'}, "
         f"best of {args.rounds} rounds of {args.steps} steps"
     )
     print(f"measured fp32 matmul peak (512/1024/2048 square GEMMs): {peak:.1f} GFLOP/s")
@@ -144,7 +158,7 @@ def main() -> None:
             f"{train_cfg.steps} steps = {train_cfg.steps * sec:5.1f} s"
         )
     torch.manual_seed(0)
-    expert = ActionExpert(params.expert, dim)
+    expert = ActionExpert(params.expert, dim).to(device)
     val = windows.subset(range(100))
     val_s = float("inf")
     for _ in range(3):

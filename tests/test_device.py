@@ -94,3 +94,25 @@ def test_every_stage_that_runs_a_model_reads_compute_device(smoke_workspace, tmp
         with pytest.raises(ParamsError, match=r"compute.device: 'cuda'.*set compute.device to cpu"):
             stage.main()
     assert sorted(p.relative_to(tmp_path) for p in (tmp_path / "data").rglob("*")) == before
+
+
+def test_the_smoke_study_records_the_device_each_stage_ran_on(smoke_workspace):
+    """`auto` on this machine: every stage that ran a model says which device it used."""
+    import json
+
+    from truckvla.cache import active_cache_dir
+    from truckvla.config import load_params
+
+    root = smoke_workspace
+    expected = dev.describe(dev.torch_device(load_params(root / "params.yaml").compute.device))
+
+    def read(path):
+        return json.loads(path.read_text())
+
+    assert read(active_cache_dir(root / "data/cache") / "embed_report.json")["device"] == expected
+    models = sorted((root / "data/models").glob("*/metrics.json"))
+    assert len(models) >= 9 and {read(m)["device"] for m in models} == {expected}
+    members = [read(m) for m in (root / "data/sweep").glob("*/metrics.json")]
+    trained = [m for m in members if "skipped" not in m]
+    assert len(trained) == 12 and {m["device"] for m in trained} == {expected}
+    assert read(root / "data/eval/metrics.json")["protocol"]["device"] == expected
