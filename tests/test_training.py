@@ -274,3 +274,33 @@ def test_without_images_zeroes_every_token_but_the_history_span():
     assert torch.equal(Preloaded(blind, ids).get(ids[::-1]), z.flip(0))
     with pytest.raises(ValueError, match="does not fit"):
         WithoutImages(contexts, 6)
+
+
+def test_a_set_too_large_to_preload_is_read_per_batch_with_the_next_batch_prefetched(task, tmp_path,
+                                                                                  monkeypatch):
+    """The same run, its contexts read per batch (the next one on a background thread) instead of held
+    in memory: the same losses, selection and weights, and every training batch after the first came
+    from a prefetch."""
+    import truckvla.training as training
+
+    train, val, contexts = task
+    cfg = dataclasses.replace(TRAIN, steps=12, val_every=6)
+    held = train_expert(e_held := new_expert(), train, val, contexts, cfg, tmp_path / "held", progress=False)
+
+    served = {"prefetched": 0, "read": 0}
+    original_read, original_getitem = training.Preloaded._read, training.Preloaded.__getitem__
+
+    def counting_getitem(self, rows):
+        if self.tokens is None and self.window_ids == list(train.window_ids):
+            hit = self._next is not None and self._next[0] == rows.tolist()
+            served["prefetched" if hit else "read"] += 1
+        return original_getitem(self, rows)
+
+    monkeypatch.setattr(training, "PRELOAD_MAX_BYTES", 0)
+    monkeypatch.setattr(training.Preloaded, "__getitem__", counting_getitem)
+    monkeypatch.setattr(training.Preloaded, "_read", original_read)
+    streamed = train_expert(e_streamed := new_expert(), train, val, contexts, cfg, tmp_path / "streamed",
+                            progress=False)
+    assert streamed.losses == held.losses and streamed.history == held.history
+    assert params_equal(e_streamed, e_held)
+    assert served == {"prefetched": cfg.steps - 1, "read": 1}

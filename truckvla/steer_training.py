@@ -307,8 +307,11 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
             rows = batch_indices(step, len(train), tc.batch_size, tc.seed)
             noise = randn((len(rows), expert.horizon, 2), step_generator(tc.seed, step), device)
             lr = apply_lr(opt, tc, step)
+            context = train_ctx[rows]
+            if step + 1 < tc.steps:
+                train_ctx.prefetch(batch_indices(step + 1, len(train), tc.batch_size, tc.seed))
             with torch.no_grad():
-                memory = expert.encode_context(train_ctx[rows])
+                memory = expert.encode_context(context)
             with autocast(device, amp):
                 loss, terms = steer_loss(expert, module, memory, noise, train.actions[rows], train.v0[rows],
                                          train.future[rows], cfg, reference)

@@ -31,8 +31,10 @@ import hashlib
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -51,6 +53,7 @@ from truckvla.expert import ActionExpert, CheckpointError, check_state_fits, sav
 from truckvla.flow import best_of, cfm_loss, sample_tau
 from truckvla.metrics import ade, fde, scenario_equal_mean
 
+_READ_LOCK = threading.Lock()  # one reader of a context source at a time (Preloaded.prefetch)
 PRELOAD_MAX_BYTES = 1 << 30  # contexts of a run up to 1 GiB are held in memory, else read per batch
 VAL_BATCH = 64  # windows per validation forward
 LAST = "last"
@@ -237,7 +240,9 @@ class Preloaded(_View):
     """The contexts of one window set, read once into one tensor when they fit PRELOAD_MAX_BYTES (else
     read per batch from the source): by position (``ctx[rows]``) or by window id (``ctx.get(ids)``, so
     it is a ContextSource too). Every training loop (experts, FVS, residuals) reads contexts through it.
-    The tokens live on `device` (read once, so no batch is copied per step)."""
+    The tokens live on `device` (read once, so no batch is copied per step). A set too large to preload
+    is read per batch, and :meth:`prefetch` reads the next batch on a background thread (into pinned
+    memory for a GPU) while the current one computes."""
 
     def __init__(self, source: ContextSource, window_ids: Sequence[str], chunk: int = 512,
                  device: torch.device | str = "cpu"):
@@ -251,6 +256,21 @@ class Preloaded(_View):
             ]
             tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
             self.tokens = tokens.to(self.device, non_blocking=True)
+        self._next: tuple[list[int], Future] | None = None
+        self._reader: ThreadPoolExecutor | None = None
+
+    def _read(self, rows: list[int]) -> Tensor:
+        with _READ_LOCK:  # sources (the cache's resident shards, an online backbone) are not thread-safe
+            batch = self.source.get([self.window_ids[i] for i in rows]).float()
+        return batch.pin_memory() if self.device.type == "cuda" else batch
+
+    def prefetch(self, rows: Tensor) -> None:
+        """Start reading `rows` (the next batch) in the background; a no-op when everything is preloaded."""
+        if self.tokens is not None:
+            return
+        self._reader = self._reader or ThreadPoolExecutor(1, thread_name_prefix="prefetch")
+        wanted = rows.tolist()
+        self._next = (wanted, self._reader.submit(self._read, wanted))
 
     def __contains__(self, window_id: str) -> bool:
         return window_id in self._row
@@ -258,7 +278,12 @@ class Preloaded(_View):
     def __getitem__(self, rows: Tensor) -> Tensor:
         if self.tokens is not None:
             return self.tokens[rows]
-        return self.source.get([self.window_ids[i] for i in rows.tolist()]).float().to(self.device)
+        wanted = rows.tolist()
+        if self._next is not None and self._next[0] == wanted:
+            batch, self._next = self._next[1].result(), None
+        else:
+            batch = self._read(wanted)
+        return batch.to(self.device, non_blocking=True)
 
     def get(self, window_ids: Sequence[str]) -> Tensor:
         try:
@@ -615,12 +640,14 @@ def _train(
         for step in range(start, end):
             t0 = time.perf_counter()
             rows = stream(step)
+            context = train_ctx[rows]
+            if step + 1 < end:
+                train_ctx.prefetch(stream(step + 1))  # read while this step computes
             gen = step_generator(cfg.seed, step)
             lr = apply_lr(opt, cfg, step)
             with autocast(device, amp):
-                loss = cfm_loss(
-                    expert, train.actions[rows], train_ctx[rows], generator=gen, schedule=cfg.tau_schedule
-                )
+                loss = cfm_loss(expert, train.actions[rows], context, generator=gen,
+                                schedule=cfg.tau_schedule)
             bad, grad_norm = optimizer_step(opt, list(expert.parameters()), loss, cfg.grad_clip)
             if bad is not None:
                 ids = [train.window_ids[i] for i in rows.tolist()]
