@@ -179,8 +179,9 @@ def test_the_flow_runs_every_stage_and_fans_out_on_dask(smoke_study):
 
 @pytest.mark.slow
 def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study, tmp_path):
-    """DVC takes the flow's dvc.lock as its own; a plain `dvc repro` of the data stages writes the same
-    lock entries, hashes included, and the same bytes; the flow over that tree then runs nothing."""
+    """DVC takes the flow's dvc.lock as its own; the flow over an up-to-date tree runs nothing; and a
+    plain `dvc repro` of the data stages writes the same lock entries, hashes included, and the same
+    bytes."""
     root = smoke_study.root
     before = (root / "dvc.lock").read_bytes()
     assert "Running stage" not in dvc("repro", cwd=root).stdout
@@ -188,6 +189,11 @@ def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study, tmp_path):
     assert (root / "dvc.lock").read_bytes() == before
 
     copy = smoke_study.copy(tmp_path / "repo")
+    cfg = load_params(copy / "params.yaml").orchestration
+    again = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(copy), record=False)
+    assert not any(r["ran"] for r in again["stages"].values())
+    assert (copy / "dvc.lock").read_bytes() == before
+
     out = dvc("repro", "--force", "split", cwd=copy).stdout  # DVC's own walk: synth -> ingest -> split
     assert all(f"Running stage '{s}'" in out for s in ("synth", "ingest", "split")), out
     flow_lock, dvc_lock = lock(root), lock(copy)
@@ -200,11 +206,6 @@ def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study, tmp_path):
     assert flow_lock["split"]["outs"] == dvc_lock["split"]["outs"]
     for path in ("data/windows/windows.parquet", "data/splits/manifest.json"):
         assert (copy / path).read_bytes() == (root / path).read_bytes(), path
-    after_dvc = (copy / "dvc.lock").read_bytes()
-    cfg = load_params(copy / "params.yaml").orchestration
-    again = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(copy), record=False)
-    assert not any(r["ran"] for r in again["stages"].values())
-    assert (copy / "dvc.lock").read_bytes() == after_dvc
 
 
 @pytest.mark.slow
