@@ -183,6 +183,30 @@ eval:                    # the paper's test protocol on the test corpus (DESIGN.
   candidates: 16         # K_cand of the oracle best-of metrics; K_cand = 1 is candidate 0 of the same noise
   workers: 0             # processes of one torch thread each (results do not depend on it); 0 = one per core
 
+score:                   # Truck-PDMS of every evaluated rollout in its test scene (truckvla.scoring; README)
+  ttc_bound_s: 1.5       # nuPlan/NAVSIM use 0.95 s for cars; a loaded truck brakes at 4.5 m/s^2, not 7 (world.vehicles), so 1.5x
+  ttc_step_s: 0.1        # projection instants at the log rate
+  stopped_speed: 0.05    # m/s, nuPlan's stopped-speed threshold of its at-fault collision rules
+  min_progress_m: 5.0    # NAVSIM: below this expert progress every plan gets EP = 1
+  comfort:               # NAVSIM's comfort check with a loaded Class 8's limits where they differ from a car's
+    lon_accel_min: -4.5  # FMVSS 121 loaded stop from 60 mph in 250 ft is ~4.7 m/s^2 (TruckLimits.b_hard); cars: -4.05
+    lon_accel_max: 1.5   # a loaded tractor is power/traction limited near 1 m/s^2 (TruckLimits.a_launch); cars: 2.40
+    lat_accel_max: 2.0   # ~0.2 g, what a careful truck driver never exceeds (TruckLimits.a_lat_max); cars: 4.89
+    lon_jerk_max: 4.13   # nuPlan/NAVSIM's bound; no truck-specific standard exists
+    yaw_rate_max: 0.95   # rad/s, nuPlan/NAVSIM's bound
+    yaw_accel_max: 1.93  # rad/s^2, nuPlan/NAVSIM's bound
+    rollover_threshold_g: 0.35  # static rollover threshold of a loaded van semitrailer, 0.3-0.4 g (UMTRI)
+    rollover_margin_min: 0.3    # kept for the trailer's transient overshoot of the tractor's lateral acceleration
+  tracker:               # the non-reactive simulation's controller (truckvla.scoring.tracker)
+    preview_time_s: 1.0
+    preview_min_m: 8.0
+    damping: 1.0         # critically damped return to the path
+    speed_gain: 1.0
+    position_gain: 0.3
+    brake_max: 7.0       # wide on purpose (dry-road tyre limit ~0.7 g): a plan asking more than a truck
+    accel_max: 3.0       # should do fails comfort, the tracker does not hide it
+  figure_windows: 3      # test windows in data/report/footprints.png
+
 report:                  # data/report/: tables, the data-sweep figure, consistency, the claims table
   qualitative_windows: 4 # test windows drawn in the qualitative figure
   paper:                 # the paper's headline numbers, % reductions from its Table I (reference values)
@@ -273,6 +297,7 @@ profiles:                # every profile lists every section ({} = no override):
         val_samples: 4
     eval:
       windows_per_scenario: 3
+    score: {}
     report: {}
     orchestration: {}
   default:
@@ -285,6 +310,7 @@ profiles:                # every profile lists every section ({} = no override):
     sft: {}
     fvs: {}
     eval: {}
+    score: {}
     report: {}
     orchestration: {}
   paper:                 # the paper's scenario counts (needs a large machine)
@@ -303,5 +329,6 @@ profiles:                # every profile lists every section ({} = no override):
     sft: {}
     fvs: {}
     eval: {}
+    score: {}
     report: {}
     orchestration: {}

@@ -392,6 +392,69 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class TrackerConfig:
+    """The tracking controller of the score stage's non-reactive simulation (truckvla.scoring.tracker)."""
+
+    preview_time_s: float  # lateral preview length Lp = max(preview_min_m, v * preview_time_s)
+    preview_min_m: float
+    damping: float  # zeta of the lateral error's return to the path
+    speed_gain: float  # 1/s, on the speed error
+    position_gain: float  # 1/s^2, on the along-path position error against the plan's timing
+    brake_max: float  # m/s^2, hardest deceleration the tracker commands
+    accel_max: float  # m/s^2, hardest acceleration it commands
+
+    def __post_init__(self):
+        for name in ("preview_time_s", "preview_min_m", "damping", "brake_max", "accel_max"):
+            _positive(name, getattr(self, name))
+        for name in ("speed_gain", "position_gain"):
+            _non_negative(name, getattr(self, name))
+
+
+@dataclass(frozen=True)
+class ComfortConfig:
+    """Truck-PDMS comfort and stability limits (truckvla.scoring.planning_score): C = 1 when all hold."""
+
+    lon_accel_min: float  # m/s^2 (negative: braking)
+    lon_accel_max: float  # m/s^2
+    lat_accel_max: float  # m/s^2
+    lon_jerk_max: float  # m/s^3, absolute
+    yaw_rate_max: float  # rad/s, absolute
+    yaw_accel_max: float  # rad/s^2, absolute
+    rollover_threshold_g: float  # static rollover threshold of the loaded semitrailer, in g
+    rollover_margin_min: float  # required 1 - |a_lat| / (threshold g) at every step
+
+    def __post_init__(self):
+        if not self.lon_accel_min < 0 < self.lon_accel_max:
+            raise ValueError(f"lon_accel_min: must be < 0 < lon_accel_max, got {self.lon_accel_min}, "
+                             f"{self.lon_accel_max}")
+        for name in ("lat_accel_max", "lon_jerk_max", "yaw_rate_max", "yaw_accel_max",
+                     "rollover_threshold_g"):
+            _positive(name, getattr(self, name))
+        if not 0 <= self.rollover_margin_min < 1:
+            raise ValueError(f"rollover_margin_min: must be in [0, 1), got {self.rollover_margin_min}")
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """Stage `score`: Truck-PDMS of every evaluated rollout in its logged test scene (data/score/)."""
+
+    ttc_bound_s: float  # a time to collision below this (constant-velocity projection) fails TTC
+    ttc_step_s: float  # spacing of the projection instants over (0, ttc_bound_s]
+    stopped_speed: float  # m/s: below it the ego (or an agent) counts as stopped (at-fault rules)
+    min_progress_m: float  # expert progress below this makes EP = 1 (nothing to progress against)
+    comfort: ComfortConfig
+    tracker: TrackerConfig
+    figure_windows: int  # test windows drawn in the qualitative footprint figure
+
+    def __post_init__(self):
+        for name in ("ttc_bound_s", "ttc_step_s", "stopped_speed", "figure_windows"):
+            _positive(name, getattr(self, name))
+        _non_negative("min_progress_m", self.min_progress_m)
+        if self.ttc_step_s > self.ttc_bound_s:
+            raise ValueError(f"ttc_step_s: must be <= ttc_bound_s={self.ttc_bound_s}, got {self.ttc_step_s}")
+
+
+@dataclass(frozen=True)
 class PaperClaims:
     """The paper's headline numbers the report compares this run with (reference values, not results);
     every one is a % reduction of the second method's error by the first."""
@@ -497,6 +560,7 @@ class Params:
     sft: SFTConfig
     fvs: FVSConfig
     eval: EvalConfig
+    score: ScoreConfig
     report: ReportConfig
     orchestration: OrchestrationConfig
 
