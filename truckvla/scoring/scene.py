@@ -11,8 +11,9 @@ rebuilt layout does not match what it logged, is not scored (SceneMissing says w
 Drivable area = the travelled way (lane 0's right edge to the last lane's left edge, moved with a
 work zone's lane shift; shoulders are not lanes, as in nuPlan/NAVSIM maps) minus every closed region
 of a work zone or incident: the full-width band from `s_full` to `s_end`, and over the taper
-(`s_start`..`s_full`) a wedge growing from the band's far side (the side the taper devices start on)
-to the full band.
+(`s_start`..`s_full`) a wedge growing linearly, as the taper's devices do, from the band's far side
+on the travelled way (where the devices start) to the full band; beyond the travelled way (the
+shoulder) a band is closed from `s_start` on.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class ScoringScene:
     logged: LoggedScene
     scenario: Scenario  # the rebuilt layout (road, closures, lane shift)
     drivable: shapely.Geometry  # world frame, prepared
+    lanes: shapely.Geometry  # the travelled way alone (no exclusions)
     closed: tuple[shapely.Geometry, ...]  # closed regions (world frame), for drawing
     static_kind: tuple[str, ...]  # kind of each logged static box
     is_device: np.ndarray  # (S,) bool: cone, drum or flare
@@ -88,7 +90,7 @@ def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray) -> ScoringScene:
     drivable = lanes.difference(shapely.union_all(closed)) if closed else lanes
     shapely.prepare(drivable)
     is_device = np.array([k in DEVICE_KINDS for k in kinds], dtype=bool)
-    return ScoringScene(logged, scn, drivable, closed, kinds, is_device)
+    return ScoringScene(logged, scn, drivable, lanes, closed, kinds, is_device)
 
 
 def _match_statics(logged: LoggedScene, scn: Scenario) -> tuple[str, ...]:
@@ -139,11 +141,15 @@ def _closed_region(scn: Scenario, c: Closure, start_lane: int, s_lo: float, s_hi
         far_low = False
     else:  # a middle lane: the taper starts on the side away from the ego (truckvla.world.scenarios)
         far_low = start_lane > c.lanes[0] if c.lanes else True
+    # the taper's devices start on the travelled way's edge (or the lane's far edge), not beyond it
     grow = np.clip((s - c.s_start) / max(c.s_full - c.s_start, 1e-6), 0.0, 1.0)
+    sh = np.interp(s, scn.road.s, scn.shift)
     if far_low:
-        hi = lo + grow * (hi - lo)
+        edge = np.maximum(lo, sh)
+        hi = edge + grow * (hi - edge)
     else:
-        lo = hi - grow * (hi - lo)
+        edge = np.minimum(hi, width + sh)
+        lo = edge - grow * (edge - lo)
     x0, y0, _ = scn.road.to_world(s, lo)
     x1, y1, _ = scn.road.to_world(s, hi)
     ring = np.concatenate([np.stack([x0, y0], 1), np.stack([x1, y1], 1)[::-1]])
