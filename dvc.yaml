@@ -302,6 +302,36 @@ stages:
     metrics:
       - data/eval/metrics.json
 
+  score:                   # Truck-PDMS of every evaluated rollout in its logged test scene (README "Truck-PDMS")
+    cmd: python -m stages.score
+    deps:
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/common.py
+      - stages/score.py
+      - stages/score_figure.py
+      - truckvla/__init__.py
+      - truckvla/config.py
+      - truckvla/logs
+      - truckvla/metrics.py
+      - truckvla/scoring
+      - truckvla/world
+      - data/windows/windows.parquet
+      - data/eval
+      - ${ingest.sources.test}    # the test logs: their scenes
+    params:
+      - profile
+      - ingest.topics           # how the logs are read, as ingest reads them
+      - ingest.scenario_table
+      - profiles.${profile}.ingest
+      - score
+      - profiles.${profile}.score
+    outs:
+      - data/score/per_window.parquet
+      - data/score/footprints.png
+    metrics:
+      - data/score/metrics.json
+
   report:
     cmd: python -m stages.report
     deps:

@@ -9,6 +9,7 @@ import numpy as np
 
 from truckvla.config import ScoreConfig
 from truckvla.logs.mcap_reader import RawLog, read_log
+from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.scene import read_scene
 from truckvla.logs.topics import DEFAULT_TOPICS, TopicMap
 from truckvla.logs.windows import interpolate_poses
@@ -25,9 +26,9 @@ class LoadedLog:
     scene: ScoringScene
 
 
-def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS) -> LoadedLog:
+def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTable | None = None) -> LoadedLog:
     """The log and its scoring scene; LogError (unreadable) or SceneMissing (no usable scene)."""
-    log = read_log(path, topic_map, read_scene=True)
+    log = read_log(path, topic_map, read_scene=True, scenarios=scenarios)
     return LoadedLog(log, scoring_scene(read_scene(log), log.pose[:, :2]))
 
 

@@ -1,0 +1,93 @@
+"""The score stage's qualitative figure: simulated tractor and trailer footprints over the scene."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon as Patch  # noqa: E402
+
+from stages.catalog import trajectory_style  # noqa: E402
+from truckvla.scoring.windows import LOGGED  # noqa: E402
+from truckvla.world.vehicles import box_corners, footprint_boxes  # noqa: E402
+
+EVERY = 10  # footprints drawn once a second
+VIEW_BEHIND, VIEW_AHEAD, VIEW_SIDE = 30.0, 200.0, 16.0  # metres around the window's start
+
+
+def pick(candidates: list[tuple], n: int) -> list[tuple]:
+    """n windows, preferring ones where a drawn method violates something, one per scenario first."""
+    def violated(c):
+        return any(c[2].scores[k]["first_violation"] for k in c[3])
+
+    ranked = [c for c in candidates if violated(c)] + [c for c in candidates if not violated(c)]
+    out, scenarios = [], set()
+    for c in ranked:
+        scenario = c[0].split("@")[0]
+        if scenario not in scenarios and len(out) < n:
+            out.append(c)
+            scenarios.add(scenario)
+    return out
+
+
+def draw_footprints(candidates: list[tuple], path: Path, n: int) -> None:
+    """candidates: [(window_id, ScoringScene, WindowResult, plan keys to draw)]; one panel per window
+    in the window's t0 frame (forward right, left up), with the logged rollout for reference."""
+    panels = pick(candidates, n)
+    fig, axes = plt.subplots(max(len(panels), 1), 1, figsize=(11, 3.2 * max(len(panels), 1)), dpi=110,
+                             squeeze=False)
+    for ax, (window_id, scene, result, keys) in zip(axes[:, 0], panels, strict=False):
+        o = result.origin
+        c, s = math.cos(o[2]), math.sin(o[2])
+
+        def local(xy, c=c, s=s, o=o):
+            xy = np.asarray(xy, float)
+            d = xy - o[:2]
+            return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+        layers = [(scene.lanes, "0.85", 1.0), *((g, "tab:red", 0.35) for g in scene.closed)]
+        for geom, colour, alpha in layers:
+            for poly in getattr(geom, "geoms", [geom]):
+                if poly.geom_type == "Polygon":
+                    ax.add_patch(Patch(local(np.array(poly.exterior.coords)), closed=True, fc=colour,
+                                       alpha=alpha, ec="none"))
+        statics = scene.logged.statics
+        for box, device in zip(statics, scene.is_device, strict=True):
+            ax.add_patch(Patch(local(box_corners(box)), closed=True, fc="tab:orange" if device else "0.4",
+                               ec="none"))
+        t0 = float(window_id.split("@")[1])
+        agents, valid = scene.logged.actor_boxes(np.array([t0]))
+        for box, ok in zip(agents[0], valid[0], strict=True):
+            if ok:
+                ax.add_patch(Patch(local(box_corners(box)), closed=True, fc="none", ec="tab:purple", lw=1))
+        for key in [LOGGED, *keys]:
+            label, colour = trajectory_style(LOGGED if key == LOGGED else key[0])
+            st = result.rollouts[key].states
+            boxes = footprint_boxes(st[:, :3], st[:, 3], "truck")[::EVERY]
+            for step in boxes:
+                for part in step:
+                    ax.add_patch(Patch(local(box_corners(part)), closed=True, fc="none", ec=colour, lw=0.8,
+                                       ls="--" if key == LOGGED else "-"))
+            score = result.scores[key]
+            ax.plot(*local(st[:, :2]).T, color=colour, lw=1.2, ls="--" if key == LOGGED else "-",
+                    label=f"{label}: Truck-PDMS {score['pdms']:.2f}"
+                    + (f" ({score['first_violation']} at {score['first_violation_t']:.1f} s)"
+                       if score["first_violation"] else ""))
+            if score["first_violation"]:
+                ax.plot(*local(np.array([score["first_violation_x"], score["first_violation_y"]])), "x",
+                        color=colour, ms=12, mew=2.5)
+        ax.set_xlim(-VIEW_BEHIND, VIEW_AHEAD)
+        ax.set_ylim(-VIEW_SIDE, VIEW_SIDE)
+        ax.set_aspect("equal")
+        ax.set_title(f"{window_id}: footprints every {EVERY * 0.1:.0f} s; grey lanes, red closed regions, "
+                     "orange devices, purple agents at t0", fontsize=8)
+        ax.legend(fontsize=6, loc="upper left")
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
