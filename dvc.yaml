@@ -340,6 +340,7 @@ stages:
       - stages/common.py
       - stages/report.py
       - stages/report_figures.py
+      - stages/report_score.py
       - stages/tracking.py
       - truckvla/__init__.py
       - truckvla/actions.py
@@ -357,6 +358,7 @@ stages:
       - truckvla/training.py
       - data/eval
       - data/sweep
+      - data/score
       - data/windows
       - data/splits
     params:

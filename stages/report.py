@@ -3,15 +3,18 @@
 Writes data/report/:
   table1.md/.csv    K_cand = 1 ADE@1/3/6.4s, FDE@6.4s and the oracle best-of-16 minADE/minFDE
   table2.md/.csv    lateral and longitudinal ADE@6.4s, final heading error
+  table3.md/.csv    Truck-PDMS and its sub-scores (data/score), with the ADE-vs-PDMS rank correlation
+                    and the paper's claims on Truck-PDMS in report.md
+  footprints.png    the score stage's simulated tractor and trailer footprints over a few test scenes
   data_sweep.png    test ADE@6.4s vs training scenarios (targeted, general; +-1 std over draws)
   qualitative.png   front camera frame and bird's-eye trajectories of a few test windows
   consistency.json  per-scenario wins (SFT vs Base, FVS vs SFT) and mean reduction per family
   claims.json       the paper-vs-this-run claims
   provenance.json   the git commit, profile and params hash the report was made at
   report.md         all of it in one page
-Every number comes from data/eval/metrics.json, data/eval/per_scenario.parquet and
-data/sweep/*/metrics.json; none is typed by hand (the paper's are params `report.paper`). The report
-is logged to the MLflow run `study`.
+Every number comes from data/eval/metrics.json, data/eval/per_scenario.parquet,
+data/sweep/*/metrics.json and data/score/metrics.json; none is typed by hand (the paper's are params
+`report.paper`). The report is logged to the MLflow run `study`.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -39,6 +43,7 @@ from stages.catalog import (
 )
 from stages.common import StageError, params, run, write_json
 from stages.report_figures import write_figures
+from stages.report_score import SCORE, read_score, score_markdown, table3
 from stages.tracking import Tracker, git_commit
 from truckvla.config import PaperClaims
 from truckvla.evaluation import consistency
@@ -326,6 +331,7 @@ def consistency_markdown(result: dict) -> str:
 def main() -> None:
     p = params()
     metrics = read_eval()
+    score = read_score()
     members = read_sweep()
     manifest = json.loads(MANIFEST.read_text())
     corpus_sizes = {c: len(manifest["corpora"][c]["train"]) for c in ("targeted", "general")}
@@ -333,6 +339,9 @@ def main() -> None:
     t1, t2 = table(metrics, TABLE1), table(metrics, TABLE2)
     write_table("table1", *t1)
     write_table("table2", *t2)
+    t3 = table3(score)
+    write_table("table3", *t3)
+    shutil.copyfile(SCORE / "footprints.png", OUT / "footprints.png")
     curves = sweep_curves(members)
     per_scenario = pq.read_table(EVAL / "per_scenario.parquet").to_pylist()
     per_seed = seed_values(per_scenario, (ADE, FDE, MIN_ADE))
@@ -343,6 +352,7 @@ def main() -> None:
     write_figures(OUT, metrics, curves, corpus_sizes, p.report.qualitative_windows)
     (OUT / "report.md").write_text(
         report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
+        + score_markdown(score, t3[0])
     )
     write_json(OUT / "provenance.json", {"profile": p.profile, "params_hash": params_hash(p), **git_commit()})
     with Tracker(p.profile).start_run(

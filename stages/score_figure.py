@@ -21,17 +21,24 @@ VIEW_BEHIND, VIEW_AHEAD, VIEW_SIDE = 30.0, 200.0, 16.0  # metres around the wind
 
 
 def pick(candidates: list[tuple], n: int) -> list[tuple]:
-    """n windows, preferring ones where a drawn method violates something, one per scenario first."""
+    """n windows of different scenarios, the families taking turns, preferring windows where a drawn
+    method violates something."""
     def violated(c):
         return any(c[2].scores[k]["first_violation"] for k in c[3])
 
     ranked = [c for c in candidates if violated(c)] + [c for c in candidates if not violated(c)]
-    out, scenarios = [], set()
+    by_family: dict[str, list[tuple]] = {}
     for c in ranked:
-        scenario = c[0].split("@")[0]
-        if scenario not in scenarios and len(out) < n:
-            out.append(c)
-            scenarios.add(scenario)
+        by_family.setdefault(c[0].split("-")[1], []).append(c)
+    out, scenarios = [], set()
+    while len(out) < n and any(by_family.values()):
+        for queue in by_family.values():
+            while queue and len(out) < n:
+                c = queue.pop(0)
+                if c[0].split("@")[0] not in scenarios:
+                    out.append(c)
+                    scenarios.add(c[0].split("@")[0])
+                    break
     return out
 
 

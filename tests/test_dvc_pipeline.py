@@ -45,7 +45,7 @@ def smoke_repo(tmp_path_factory):
     return root
 
 
-STAGES = ("synth", "ingest", "split", "embed", "base", "sft", "fvs", "eval", "report")
+STAGES = ("synth", "ingest", "split", "embed", "base", "sft", "fvs", "eval", "score", "report")
 SWEEP = [f"sweep@{s}-{b}-{d}" for s in ("targeted", "general") for b in (2, 10, 100, 200) for d in range(3)]
 
 
@@ -74,7 +74,8 @@ def test_repro_runs_every_stage_and_all_24_sweep_members(smoke_repo):
     for m in trained:
         assert (smoke_repo / "data/sweep" / m[6:] / "model.safetensors").is_file()
         assert members[m]["test"]["ade@6.4s"]["std"] >= 0
-    for name in ("table1.md", "table2.md", "data_sweep.png", "qualitative.png", "report.md", "claims.json"):
+    for name in ("table1.md", "table2.md", "table3.md", "data_sweep.png", "qualitative.png", "footprints.png",
+                 "report.md", "claims.json"):
         assert (smoke_repo / "data/report" / name).stat().st_size > 0, name
 
 
@@ -102,7 +103,7 @@ ALL_TRAINED = {"base", "sft", "fvs", "eval", *SWEEP}
 # (a key of the active profile's override, a new value, exactly the stages that read it and so go stale)
 PROFILE_EDITS = [
     ("profiles.smoke.synth.duration_s", 11.0, {"synth"}),
-    ("profiles.smoke.ingest.strict", True, {"ingest"}),
+    ("profiles.smoke.ingest.strict", True, {"ingest", "score"}),  # score reads ingest.topics
     ("profiles.smoke.split.val_fraction", 0.3, {"split", *SWEEP}),
     ("profiles.smoke.embed.batch_windows", 8, {"embed"}),
     ("profiles.smoke.expert.n_heads", 2, ALL_TRAINED),
@@ -110,6 +111,7 @@ PROFILE_EDITS = [
     ("profiles.smoke.sft.train.lr", 1.0e-4, {"sft", *SWEEP}),
     ("profiles.smoke.fvs.lambda_b", 2.0, {"fvs", "eval"}),  # eval compares fvs.alpha with each model's
     ("profiles.smoke.eval.windows_per_scenario", 2, {"eval", *SWEEP}),
+    ("profiles.smoke.score.ttc_bound_s", 2.0, {"score"}),
     ("profiles.smoke.report.qualitative_windows", 2, {"report"}),
     ("profiles.smoke.orchestration.retries", 5, set()),  # no stage reads orchestration (but accepted_dir)
     ("profiles.paper.fvs.lambda_b", 2.0, set()),  # not the active profile
