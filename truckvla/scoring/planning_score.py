@@ -34,11 +34,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from scipy.signal import savgol_filter
 
 from truckvla.config import ScoreConfig
 from truckvla.scoring.scene import ScoringScene
-from truckvla.scoring.tracker import DT, Rollout
+from truckvla.scoring.tracker import DT, Rollout, savgol
 from truckvla.world.road import to_road
 from truckvla.world.vehicles import G, box_corners, boxes_overlap, footprint_boxes, point_box_distance
 
@@ -191,22 +190,32 @@ def _devices(fp, ws: WindowScene):
 
 def _ttc(fp, st, ws: WindowScene, cfg: ScoreConfig) -> float:
     taus = np.arange(1, int(round(cfg.ttc_bound_s / cfg.ttc_step_s)) + 1) * cfg.ttc_step_s  # (U,)
-    moving = st[:, 4] >= cfg.stopped_speed
+    n = len(fp)
+    objects = np.concatenate([ws.agents, np.broadcast_to(ws.statics, (n, *ws.statics.shape))], 1)  # (T, O, 5)
+    object_vel = np.concatenate([ws.agent_velocity, np.zeros((n, len(ws.statics), 2))], 1)
+    valid = np.concatenate([ws.agent_valid, np.ones((n, len(ws.statics)), dtype=bool)], 1)
     vel = st[:, 4:5] * np.stack([np.cos(st[:, 2]), np.sin(st[:, 2])], -1)  # (T, 2)
-    ego = np.broadcast_to(fp[:, None], (len(fp), len(taus), *fp.shape[1:])).copy()  # (T, U, 2, 5)
-    ego[..., :2] += (taus[None, :, None] * vel[:, None, :])[:, :, None, :]
-    agents = np.broadcast_to(ws.agents[:, None], (len(fp), len(taus), *ws.agents.shape[1:])).copy()
-    agents[..., :2] += taus[None, :, None, None] * ws.agent_velocity[:, None]
-    objects = np.concatenate([agents, np.broadcast_to(ws.statics, (*agents.shape[:2], *ws.statics.shape))], 2)
-    valid = np.concatenate([ws.agent_valid, np.ones((len(fp), len(ws.statics)), dtype=bool)], 1)
-    now = boxes_overlap(fp[:, :, None], objects[:, 0][:, None]).any(1)  # already touching: NC's business
-    ahead = np.ones_like(valid)
+    # only pairs whose centres can come close enough within the bound (at their relative speed) are projected
+    closing = object_vel - vel[:, None, :]
+    reach = np.hypot(closing[..., 0], closing[..., 1]) * taus[-1] + np.hypot(objects[..., 3], objects[..., 4])
+    near = np.zeros(valid.shape, dtype=bool)
     for part in range(fp.shape[1]):
-        rel = objects[:, 0, :, :2] - fp[:, part, None, :2]
-        bearing = np.arctan2(rel[..., 1], rel[..., 0]) - fp[:, part, None, 2]
-        ahead &= np.abs((bearing + np.pi) % (2 * np.pi) - np.pi) <= np.radians(BEHIND_DEG)
-    hit = boxes_overlap(ego[:, :, :, None], objects[:, :, None]).any((1, 2))  # (T, objects)
-    return float(not (hit & valid & ahead & ~now & moving[:, None]).any())
+        gap = np.hypot(*(objects[..., :2] - fp[:, part, None, :2]).transpose(2, 0, 1))
+        near |= gap <= reach + np.hypot(fp[:, part, 3], fp[:, part, 4])[:, None]
+    k, j = np.nonzero(near & valid & (st[:, 4] >= cfg.stopped_speed)[:, None])
+    if not len(k):
+        return 1.0
+    ego, obj = fp[k], objects[k, j]  # (P, 2, 5), (P, 5)
+    now = boxes_overlap(ego, obj[:, None]).any(1)  # already touching: NC's business
+    rel = obj[:, None, :2] - ego[..., :2]
+    bearing = np.arctan2(rel[..., 1], rel[..., 0]) - ego[..., 2]
+    ahead = (np.abs((bearing + np.pi) % (2 * np.pi) - np.pi) <= np.radians(BEHIND_DEG)).all(1)
+    ego_at = np.repeat(ego[:, None], len(taus), 1)  # (P, U, 2, 5)
+    ego_at[..., :2] += (taus[None, :, None] * vel[k][:, None, :])[:, :, None, :]
+    obj_at = np.repeat(obj[:, None], len(taus), 1)  # (P, U, 5)
+    obj_at[..., :2] += taus[None, :, None] * object_vel[k, j][:, None, :]
+    hit = boxes_overlap(ego_at, obj_at[:, :, None]).any((1, 2))
+    return float(not (hit & ahead & ~now).any())
 
 
 def _progress(st, ws: WindowScene) -> float:
@@ -220,10 +229,8 @@ def _comfort(st, cfg: ScoreConfig) -> tuple[float, float, float]:
     c = cfg.comfort
     window = min(COMFORT_WINDOW, len(st) - (1 - len(st) % 2))
     v, yaw = st[:, 4], np.unwrap(st[:, 2])
-    acc = savgol_filter(v, window, 3, deriv=1, delta=DT)
-    jerk = savgol_filter(v, window, 3, deriv=2, delta=DT)
-    yaw_rate = savgol_filter(yaw, window, 3, deriv=1, delta=DT)
-    yaw_acc = savgol_filter(yaw, window, 3, deriv=2, delta=DT)
+    acc, jerk = savgol(v, window, 1), savgol(v, window, 2)
+    yaw_rate, yaw_acc = savgol(yaw, window, 1), savgol(yaw, window, 2)
     lat = v * yaw_rate
     margin = 1.0 - np.abs(lat).max() / (c.rollover_threshold_g * G)
     ok = (

@@ -17,6 +17,7 @@ braking and traction bounds and through the world's throttle/brake lag (world.si
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -131,9 +132,18 @@ def _timing(cum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if len(cum) < SMOOTH_STEPS:
         v = np.gradient(cum, DT)
         return v, np.gradient(v, DT)
-    v = savgol_filter(cum, SMOOTH_STEPS, 3, deriv=1, delta=DT, mode="interp")
-    a = savgol_filter(cum, SMOOTH_STEPS, 3, deriv=2, delta=DT, mode="interp")
-    return v, a
+    return savgol(cum, SMOOTH_STEPS, 1), savgol(cum, SMOOTH_STEPS, 2)
+
+
+def savgol(x: np.ndarray, window: int, deriv: int) -> np.ndarray:
+    """The deriv-th derivative of x (sampled every DT) by a cubic Savitzky-Golay fit, edges included
+    (scipy's mode "interp"); the filter is linear, so it is applied as a cached matrix."""
+    return _savgol_matrix(len(x), window, deriv) @ x
+
+
+@functools.lru_cache(maxsize=32)
+def _savgol_matrix(n: int, window: int, deriv: int) -> np.ndarray:
+    return savgol_filter(np.eye(n), window, 3, deriv=deriv, delta=DT, axis=0, mode="interp")
 
 
 def _project(path, seg, seg_len, start: int, x: float, y: float) -> tuple[int, float, float]:
