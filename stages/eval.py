@@ -13,8 +13,9 @@ Writes data/eval/:
                         "k16": {...}}}} (DVC metrics; std is the sample std over seeds)
   per_window.parquet    one row per (method, seed, window) with every metric
   per_scenario.parquet  one row per (method, seed, scenario): the scenario means
-  trajectories.safetensors  seed 0, candidate 0 trajectory of every method per window (the report's
-                        qualitative figure), window ids in its metadata
+  trajectories.safetensors  candidate 0 (K_cand = 1) trajectory of every method per window: "<method>"
+                        for the first seed (the report's qualitative figure) and "<method>@seed<s>" for
+                        every seed (the score stage's rollouts); window ids in its metadata
 One MLflow run `eval` holds the aggregates and these files.
 """
 
@@ -202,8 +203,9 @@ def _main(p: Params) -> None:
             per_seed[method].append(seed_means(per_window, test))
             window_rows += _rows(method, seed, test, per_window)
             scenario_rows += _scenario_rows(method, seed, test, per_window)
+            examples[f"{method}@seed{seed}"] = trajectories[method][:, 0].clone()
             if seed == cfg.seeds[0]:
-                examples[method] = trajectories[method][:, 0].contiguous()
+                examples[method] = trajectories[method][:, 0].clone()
 
     methods = {}
     for method in METHODS:

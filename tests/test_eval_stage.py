@@ -20,6 +20,7 @@ import stages.eval
 import stages.fvs
 import stages.report
 import stages.runs
+import stages.score
 import stages.sweep
 from stages.catalog import model
 from stages.common import StageError
@@ -27,7 +28,7 @@ from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
 EXPERIMENT = "test-eval-stage"
-PARTS = ("data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
+PARTS = ("data/raw", "data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
 MEMBERS = (
     ("targeted", 2, 0),
     ("general", 2, 0),
@@ -73,6 +74,7 @@ def study(smoke_fvs_workspace, tmp_path_factory, mlflow_store):
         for source, budget, draw in MEMBERS:
             argv = ("sweep", source, str(budget), str(draw))
             logs[argv] = run_stage(root, mp, mlflow_store, stages.sweep.main, argv)
+        logs["score"] = run_stage(root, mp, mlflow_store, stages.score.main)
         logs["report"] = run_stage(root, mp, mlflow_store, stages.report.main)
     return root, logs
 
@@ -105,6 +107,24 @@ def test_per_window_and_per_scenario_tables_cover_every_method_seed_and_window(s
     scenarios = pq.read_table(root / "data/eval/per_scenario.parquet")
     assert scenarios.num_rows == n_methods * len(proto["seeds"]) * proto["test_scenarios"]
     assert set(WINDOW_METRIC_KEYS) <= set(windows.column_names)
+
+
+def test_the_score_stage_simulates_every_eval_seed_of_every_method(study):
+    """eval saves each seed's K_cand = 1 trajectories; the score stage scores all of them, in the smoke
+    test scenes (real logs of the smoke study), and the report renders them as Table III."""
+    root, _ = study
+    proto = json.loads((root / "data/eval/metrics.json").read_text())["protocol"]
+    score = json.loads((root / "data/score/metrics.json").read_text())
+    assert score["protocol"]["seeds"] == proto["seeds"] and not score["unscorable"]
+    assert score["protocol"]["windows_scored"] == proto["windows"]
+    assert set(score["methods"]) == {"logged", *stages.eval.METHODS}
+    for method in stages.eval.METHODS:
+        assert score["methods"][method]["all"]["pdms"]["seeds"] == len(proto["seeds"]), method
+    rows = pq.read_table(root / "data/score/per_window.parquet").num_rows
+    logged = score["sanity"]["logged_windows"]
+    assert rows == proto["windows"] * len(stages.eval.METHODS) * len(proto["seeds"]) + logged
+    report = (root / "data/report/report.md").read_text()
+    assert "## Table III: Truck-PDMS" in report and (root / "data/report/footprints.png").is_file()
 
 
 def test_the_worker_count_does_not_change_the_numbers(study, tmp_path, monkeypatch, mlflow_store):
@@ -210,6 +230,7 @@ def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeyp
     copy_workspace(root, tmp_path)
     shutil.copytree(root / "data/eval", tmp_path / "data/eval")
     shutil.copytree(root / "data/sweep", tmp_path / "data/sweep")
+    shutil.copytree(root / "data/score", tmp_path / "data/score")
     (tmp_path / "data/eval/metrics.json").write_text(json.dumps(metrics))
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
     report = (tmp_path / "data/report/report.md").read_text()
@@ -259,6 +280,7 @@ def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_diff
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.fvs.main)
     set_params(tmp_path, fvs={"alpha": 1.0}, eval={"workers": 1})
     out = run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
+    run_stage(tmp_path, monkeypatch, mlflow_store, stages.score.main)
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
     proto = json.loads((tmp_path / "data/eval/metrics.json").read_text())["protocol"]
     steps = load_params(tmp_path / "params.yaml").expert.sample_steps
@@ -291,6 +313,7 @@ def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_diff
                 test, inputs.cache, noise)[name][:, 0] for a in (0.5, 1.0))
         assert torch.allclose(written[name], half, atol=1e-5), name
         assert float((written[name] - one).abs().max()) > 1e-4, name
+        assert torch.equal(written[f"{name}@seed0"], written[name])  # the score stage's rollouts of seed 0
 
 
 def test_the_report_is_logged_to_the_study_run(study, mlflow_store):

@@ -90,8 +90,8 @@ def score_rollout(rollout: Rollout, ws: WindowScene, cfg: ScoreConfig, expert_pr
         k = int(np.flatnonzero(~inside.all(1))[0])
         part = int(np.flatnonzero(~inside[k])[0])
         violations.append(("off drivable area", k, fp[k, part, :2]))
-    offroad = _outside_area(polys.ravel(), ws) if not dac else 0.0
-    trailer_offroad = _outside_area(polys[:, 1], ws) if not dac else 0.0
+    offroad = _outside_area(polys[~inside], ws)  # a footprint inside adds nothing outside
+    trailer_offroad = _outside_area(polys[:, 1][~inside[:, 1]], ws)
 
     clearance, strikes, strike = _devices(fp, ws)
     if strike is not None:
@@ -161,6 +161,8 @@ def _behind(body: np.ndarray, obj: np.ndarray) -> bool:
 
 
 def _outside_area(polys: np.ndarray, ws: WindowScene) -> float:
+    if not len(polys):
+        return 0.0
     return float(shapely.difference(shapely.union_all(polys), ws.scene.drivable).area)
 
 
