@@ -120,8 +120,8 @@ def study(root: str = ".", force: list[str] | None = None, record: bool = True) 
 
 
 def record_study(root: str, params: Params, results: dict, seconds: float) -> str:
-    """The study's MLflow run (eval metrics, dvc.lock, eval and report artifacts) and its registered FVS
-    model; returns the registry decision."""
+    """The study's MLflow run (eval and score metrics, dvc.lock, eval and report artifacts) and its
+    registered FVS model; returns the registry decision."""
     from pipeline.registry import register, study_candidate
     from stages.tracking import Tracker, flatten, git_commit, tracking_uri
 
@@ -139,6 +139,11 @@ def record_study(root: str, params: Params, results: dict, seconds: float) -> st
             methods = json.loads(eval_file.read_text())["methods"]
             run.log_metrics({k: v for k, v in flatten(methods).items() if _is_float(v)}, 0)
             run.log_artifacts(eval_file, "eval")
+        score_file = Path(root) / "data/score/metrics.json"
+        if score_file.is_file():  # Truck-PDMS per method: score/<method>.all.<metric>.mean|std
+            score = json.loads(score_file.read_text())["methods"]
+            run.log_metrics({f"score/{k}": v for k, v in flatten(score).items() if _is_float(v)}, 0)
+            run.log_artifacts(score_file, "score")
         run.log_artifacts(Path(root) / "dvc.lock")
         if (Path(root) / "data/report").is_dir():
             run.log_artifacts(Path(root) / "data/report", "report")
