@@ -25,7 +25,13 @@ from truckvla.world.road import to_road
 from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 from truckvla.world.types import TruckGeometry
-from truckvla.world.vehicles import box_corners, footprint_boxes, steady_articulation, trailer_axle_xy
+from truckvla.world.vehicles import (
+    box_corners,
+    boxes_overlap,
+    footprint_boxes,
+    steady_articulation,
+    trailer_axle_xy,
+)
 
 P = load_params("params.yaml", "default")
 CFG = P.score
@@ -246,3 +252,28 @@ def test_a_log_whose_world_spec_rebuilds_another_scene_is_unscorable(tmp_path):
     log = read_log(_write(moved, tmp_path / "respec.mcap"))
     with pytest.raises(SceneMissing, match="re-run synth"):
         scoring_scene(read_scene(log), log.pose[:, :2])
+
+
+def _agent_scene(test_logs, start_x: float, speed: float) -> WindowScene:
+    """One car on the ego's line (y = 0), from x = start_x at a constant speed."""
+    t = np.arange(65) * 0.1
+    boxes = np.zeros((65, 1, 5))
+    boxes[:, 0, 0], boxes[:, 0, 3], boxes[:, 0, 4] = start_x + speed * t, 2.4, 0.95
+    velocity = np.zeros((65, 1, 2))
+    velocity[:, 0, 0] = speed
+    return WindowScene(boxes, np.ones((65, 1), bool), velocity, np.zeros((0, 5)), np.zeros(0, bool),
+                       test_logs[0][0].scene)
+
+
+@pytest.mark.parametrize(("start_x", "speed", "nc"), [
+    (-40.0, 18.0, 1.0),  # a car closing from behind rear-ends the trailer: not the ego's fault
+    (40.0, 5.0, 0.0),  # the ego runs into a slower car ahead: at fault
+])
+def test_who_is_at_fault_in_a_collision(test_logs, start_x, speed, nc):
+    v = 10.0
+    plan = np.stack([v * 0.1 * np.arange(1, 65), np.zeros(64), np.zeros(64)], 1)
+    rollout = track(plan, InitialState(0.0, 0.0, 0.0, 0.0, v, 0.0, 0.0), CFG.tracker)
+    fp = footprint_boxes(rollout.states[:, :3], rollout.states[:, 3], "truck")
+    ws = _agent_scene(test_logs, start_x, speed)
+    assert boxes_overlap(fp, ws.agents).any(), "the car must touch the truck for the rule to matter"
+    assert score_rollout(rollout, ws, CFG, None)["nc"] == nc
