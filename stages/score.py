@@ -96,6 +96,11 @@ def main() -> None:
     windows = [r for r in pq.read_table(WINDOWS).to_pylist() if r["corpus"] == TEST_CORPUS]
     if not windows:
         raise StageError(f"{WINDOWS} has no {TEST_CORPUS!r} windows: run ingest with test logs")
+    missing = sorted(set(eval_ids) - {r["window_id"] for r in windows})
+    if missing:
+        raise StageError(f"{len(missing)} windows of {EVAL}/trajectories.safetensors (e.g. {missing[0]}) "
+                         f"are not {TEST_CORPUS!r} windows of {WINDOWS}: data/eval is older than the "
+                         "windows; re-run eval (dvc repro eval)")
     ade = {(r["method"], r["seed"], r["window_id"]): r[ADE]
            for r in pq.read_table(EVAL / "per_window.parquet", columns=["method", "seed", "window_id", ADE])
            .to_pylist()}

@@ -134,3 +134,14 @@ def test_a_model_name_outside_the_catalog_is_refused(workspace, monkeypatch, tmp
     monkeypatch.chdir(copy)
     with pytest.raises(StageError, match="'my-model@seed0' names no model"):
         stages.score.main()
+
+
+def test_eval_windows_that_are_no_test_windows_name_the_stage_to_rerun(workspace, monkeypatch, tmp_path):
+    root, rows = workspace
+    copy = tmp_path / "ws"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    table = pq.read_table(copy / "data/windows/windows.parquet").to_pylist()
+    pq.write_table(pa.Table.from_pylist(table[1:]), copy / "data/windows/windows.parquet")
+    monkeypatch.chdir(copy)
+    with pytest.raises(StageError, match=r"data/eval is older than the windows; re-run eval"):
+        stages.score.main()

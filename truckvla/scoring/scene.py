@@ -72,6 +72,9 @@ def spec_of(logged: LoggedScene) -> ScenarioSpec:
 
 def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray) -> ScoringScene:
     """Rebuild and check the layout of the log's spec; `ego_xy` (N, 2) are the logged ego positions."""
+    if not logged.articulated:
+        raise SceneMissing(logged.path, "the ego is not a tractor-semitrailer (its scene entity has one "
+                                        "cube): Truck-PDMS scores articulated trucks only")
     spec = spec_of(logged)
     try:
         scn = make_scenario(spec)
