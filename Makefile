@@ -30,7 +30,7 @@ study: $(STAMP)
 	$(DVC) stage list --name-only | grep '^sweep@' | \
 	  xargs -P $(JOBS) -n 1 $(DVC) --wait-for-lock repro --single-item --quiet
 	$(DVC) repro
-	@echo "Report: data/report/report.md (tables, figures and the paper-vs-this-run claims); make results writes docs/results.md from it."
+	@echo "Report: data/report/report.md (tables, Table III Truck-PDMS, figures and the paper-vs-this-run claims); make results writes docs/results.md from it."
 	@echo "MLflow UI: $(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath .)/mlflow.db --host 127.0.0.1"
 
 results: $(STAMP)  # docs/results.md from data/report/ (refused when the report is out of date)
