@@ -118,6 +118,7 @@ def score_markdown(score: dict, table: str) -> str:
 seeds {proto["seeds"]} where there are several ({proto["seeds_note"]}). The logged expert, tracked the
 same way, scores NC = DAC = 1 on {sanity["logged_nc_dac_rate"]:.1%} of {sanity["logged_windows"]} test
 windows. {skipped}
+
 {table}
 ### Does lower ADE mean a better Truck-PDMS?
 
