@@ -89,7 +89,8 @@ def score_rollout(rollout: Rollout, ws: WindowScene, cfg: ScoreConfig, expert_pr
     if not dac:
         k = int(np.flatnonzero(~inside.all(1))[0])
         part = int(np.flatnonzero(~inside[k])[0])
-        violations.append(("off drivable area", k, fp[k, part, :2]))
+        where = shapely.difference(polys[k, part], ws.scene.drivable).representative_point()
+        violations.append(("off drivable area", k, np.array([where.x, where.y])))
     offroad = _outside_area(polys[~inside], ws)  # a footprint inside adds nothing outside
     trailer_offroad = _outside_area(polys[:, 1][~inside[:, 1]], ws)
 
