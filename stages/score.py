@@ -12,7 +12,7 @@ Writes data/score/:
   per_window.parquet  one row per (method, seed, window): sub-scores, measures, first violation, ADE
   footprints.png      the qualitative figure: simulated footprints of Base, SFT and FVS over the scene
 Logs without scene ground truth (recorded drives) are listed under "unscorable" with the reason; their
-windows are not scored.
+windows are not scored. A plan with non-finite waypoints is listed under "unscorable_plans".
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def main() -> None:
     for r in windows:
         by_log[r["source_file"]].append(r)
 
-    rows, unscorable, figure = [], [], []
+    rows, unscorable, bad_plans, figure = [], [], [], []
     for path, log_windows in tqdm(sorted(by_log.items()), desc="score", unit="log"):
         try:
             loaded = load_log(path, topics, table)
@@ -122,6 +122,10 @@ def main() -> None:
         for r in sorted(log_windows, key=lambda r: r["t0"]):
             j = eval_index.get(r["window_id"])
             window_plans = {} if j is None else {key: v[j] for key, v in plans.items()}
+            for key in [k for k, plan in window_plans.items() if not np.isfinite(plan).all()]:
+                del window_plans[key]  # a NaN plan cannot be driven: listed, not scored as 0 or 1
+                bad_plans.append({"method": key[0], "seed": key[1], "window_id": r["window_id"],
+                                  "reason": f"non-finite waypoints in {EVAL}/trajectories.safetensors"})
             result = score_window(loaded, r["t0"], np.reshape(r["history"], (-1, 3)),
                                   np.reshape(r["future"], (-1, 3)), window_plans, p.score)
             for key, s in result.scores.items():
@@ -137,6 +141,7 @@ def main() -> None:
     pq.write_table(pa.Table.from_pylist(rows), OUT / "per_window.parquet")
     draw_footprints(figure, OUT / "footprints.png", p.score.figure_windows)
     payload = summarize(rows, unscorable, seeds, seeds_note, len(windows), wall)
+    payload["unscorable_plans"] = bad_plans
     write_json(OUT / "metrics.json", payload)
     n_scored = payload["protocol"]["windows_scored"]
     print(f"score: {len(rows)} rollouts in {n_scored} windows ({len(unscorable)} logs unscorable) in "

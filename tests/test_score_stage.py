@@ -15,7 +15,7 @@ import torch
 import yaml
 from foreign_logs import Drive as ForeignDrive
 from foreign_logs import write_foxglove
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
 import stages.score
 from stages.catalog import CTRV
@@ -145,3 +145,19 @@ def test_eval_windows_that_are_no_test_windows_name_the_stage_to_rerun(workspace
     monkeypatch.chdir(copy)
     with pytest.raises(StageError, match=r"data/eval is older than the windows; re-run eval"):
         stages.score.main()
+
+
+def test_a_plan_with_nan_waypoints_is_listed_and_the_rest_is_scored(workspace, monkeypatch, tmp_path):
+    root, rows = workspace
+    copy = tmp_path / "ws"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    path = copy / "data/eval/trajectories.safetensors"
+    tensors = load_file(str(path))
+    j = next(i for i, r in enumerate(rows) if not r["scenario_id"].startswith("fleet"))
+    tensors[f"{CTRV.name}@seed1"][j, 10] = float("nan")
+    save_file(tensors, str(path), metadata={"window_ids": json.dumps([r["window_id"] for r in rows])})
+    metrics = _run(copy, monkeypatch)
+    (bad,) = metrics["unscorable_plans"]
+    assert (bad["method"], bad["seed"], bad["window_id"]) == (CTRV.name, 1, rows[j]["window_id"])
+    scored = pq.read_table(copy / "data/score/per_window.parquet").num_rows
+    assert scored == len([r for r in rows if not r["scenario_id"].startswith("fleet")]) * 3 - 1
