@@ -96,6 +96,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/runs.py
+      - stages/scores.py
       - stages/tracking.py
       - stages/windows.py
       - truckvla/__init__.py
@@ -129,6 +130,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/runs.py
+      - stages/scores.py
       - stages/sft.py
       - stages/tracking.py
       - stages/windows.py
@@ -168,6 +170,7 @@ stages:
       - stages/common.py
       - stages/fvs.py
       - stages/runs.py
+      - stages/scores.py
       - stages/tracking.py
       - stages/windows.py
       - truckvla/__init__.py
@@ -214,6 +217,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/runs.py
+      - stages/scores.py
       - stages/sweep.py
       - stages/sweep_member.py
       - stages/tracking.py
@@ -258,6 +262,7 @@ stages:
       - stages/common.py
       - stages/eval.py
       - stages/runs.py
+      - stages/scores.py
       - stages/tracking.py
       - stages/windows.py
       - truckvla/__init__.py

@@ -15,7 +15,8 @@ Writes data/eval/:
   per_scenario.parquet  one row per (method, seed, scenario): the scenario means
   trajectories.safetensors  seed 0, candidate 0 trajectory of every method per window (the report's
                         qualitative figure), window ids in its metadata
-One MLflow run `eval` holds the aggregates and these files.
+Every model's run carries its test scores (stages.scores: `test/k1/ade_6.4s/mean`, ...; CTRV and the blind
+variant get a run of their own); one MLflow run `eval` holds the protocol and these files.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from tqdm import tqdm
 from stages.catalog import CATALOG, CTRV, STEERED_BASE, of_kind
 from stages.common import StageError, params, run, workers, write_json
 from stages.runs import load_inputs, load_trained_expert, peak_rss_mb, split_windows
+from stages.scores import log_test_scores
 from stages.tracking import Tracker, git_commit
 from truckvla.config import Params
 from truckvla.evaluation import (
@@ -280,21 +282,16 @@ def write(payload, window_rows, scenario_rows, examples, window_ids) -> None:
 
 
 def track(p: Params, payload: dict, data_tags: dict) -> None:
+    """Each model's test scores on its own run (stages.scores); the protocol and these files on a run
+    `eval`."""
     tracker = Tracker(p.profile)
+    log_test_scores(tracker, payload["methods"], data_tags)
     with tracker.start_run(
         "eval",
         params={"stage": "eval", "eval": payload["protocol"]},
         tags={"stage": "eval", **git_commit(), **data_tags},
     ) as tracked:
-        for method, cells in payload["methods"].items():
-            for k, metrics in cells.items():
-                if isinstance(metrics, dict):
-                    tracked.log_metrics(
-                        {f"{method}/{k}/{m}/{s}": v[s] for m, v in metrics.items() for s in ("mean", "std")},
-                        0,
-                    )
         tracked.log_artifacts(OUT, "eval")
-
 
 if __name__ == "__main__":
     run(main)

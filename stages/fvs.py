@@ -28,6 +28,7 @@ import torch
 from stages.catalog import STEERED_BASE, made_by, model
 from stages.common import StageError, params, run, write_json
 from stages.runs import METRICS_FILE, init_from, load_inputs, peak_rss_mb, split_windows
+from stages.scores import selected_metrics
 from stages.tracking import Tracker, git_commit
 from truckvla.config import FVSConfig, Params
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
@@ -173,8 +174,8 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
     }
     write_json(out_dir / METRICS_FILE, summary)
     tracked.log_metrics({f"sft/{k}": v for k, v in sft_val.items()}, 0)
-    tracked.log_metrics({"best_step": result.best_step, "wall_s": wall, "steps_per_s": summary["steps_per_s"],
-                         **{f"best/{k}": v for k, v in summary["val"].items()}}, cfg.train.steps)
+    tracked.log_metrics({"wall_s": wall, "steps_per_s": summary["steps_per_s"],
+                         **selected_metrics(result.best_step, summary["val"])}, cfg.train.steps)
     tracked.log_artifacts(out_dir, "model")
     tracked.end("FINISHED")
     print(f"{name}: val {VAL_METRIC} {sft_val[VAL_METRIC]:.3f} m (frozen SFT) -> "

@@ -4,6 +4,7 @@ Writes data/report/:
   table1.md/.csv    K_cand = 1 ADE@1/3/6.4s, FDE@6.4s and the oracle best-of-16 minADE/minFDE
   table2.md/.csv    lateral and longitudinal ADE@6.4s, final heading error
   data_sweep.png    test ADE@6.4s vs training scenarios (targeted, general; +-1 std over draws)
+  data_sweep.md/.csv  its table (both also logged on the sweep's parent MLflow run)
   qualitative.png   front camera frame and bird's-eye trajectories of a few test windows
   consistency.json  per-scenario wins (SFT vs Base, FVS vs SFT) and mean reduction per family
   claims.json       the paper-vs-this-run claims
@@ -39,7 +40,7 @@ from stages.catalog import (
 )
 from stages.common import StageError, params, run, write_json
 from stages.report_figures import write_figures
-from stages.tracking import Tracker, git_commit
+from stages.tracking import TrackedRun, Tracker, git_commit
 from truckvla.config import PaperClaims
 from truckvla.evaluation import consistency
 from truckvla.metrics import ci95
@@ -100,6 +101,17 @@ def sweep_curves(members: list[dict]) -> dict[str, list[tuple[int, float, float,
         )
         curves.setdefault(source, []).append((budget, mean, std, len(values)))
     return curves
+
+
+def sweep_table(curves: dict) -> tuple[str, list[list]]:
+    """(Markdown, CSV rows) of the data-sweep curves: data_sweep.md/.csv, the report's sweep table."""
+    md = ["| source | budget (scenarios) | test ADE@6.4s, mean over draws | std over draws | draws |",
+          "|---|---|---|---|---|"]
+    rows = [["source", "budget", "ade@6.4s_mean", "ade@6.4s_std", "draws"]]
+    for source, points in curves.items():
+        md += [f"| {source} | {b} | {m:.4f} | {s:.4f} | {n} |" for b, m, s, n in points]
+        rows += [[source, b, m, s, n] for b, m, s, n in points]
+    return "\n".join(md) + "\n", rows
 
 
 def sweep_draws(members: list[dict]) -> dict[str, dict[int, list[float]]]:
@@ -334,6 +346,7 @@ def main() -> None:
     write_table("table1", *t1)
     write_table("table2", *t2)
     curves = sweep_curves(members)
+    write_table("data_sweep", *sweep_table(curves))
     per_scenario = pq.read_table(EVAL / "per_scenario.parquet").to_pylist()
     per_seed = seed_values(per_scenario, (ADE, FDE, MIN_ADE))
     claim_rows = claims(metrics, curves, corpus_sizes, p.report.paper, per_seed, sweep_draws(members))
@@ -345,11 +358,22 @@ def main() -> None:
         report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
     )
     write_json(OUT / "provenance.json", {"profile": p.profile, "params_hash": params_hash(p), **git_commit()})
-    with Tracker(p.profile).start_run(
+    tracker = Tracker(p.profile)
+    with tracker.start_run(
         "study", params={"stage": "report", "profile": p.profile}, tags={"stage": "report", **git_commit()}
     ) as tracked:
         tracked.log_metrics({f"claim/{i}": r["this_run"] for i, r in enumerate(claim_rows)}, 0)
         tracked.log_artifacts(OUT, "report")
+    from mlflow.exceptions import MlflowException
+
+    for parent in sorted({m["parent_run_id"] for m in members}):  # the sweep's figure on the sweep's run
+        try:
+            tracker.client.get_run(parent)
+        except MlflowException:
+            print(f"note: the sweep's parent run {parent} is not in {tracker.uri}: its figure is only here")
+            continue
+        for name in ("data_sweep.png", "data_sweep.md", "data_sweep.csv"):
+            TrackedRun(tracker.client, parent).log_artifacts(OUT / name, "report")
     print(f"report: {OUT / 'report.md'}")
 
 
@@ -372,12 +396,7 @@ def params_hash(p) -> str:
 
 def report_markdown(profile, metrics, t1, t2, claim_rows, cons, curves) -> str:
     proto = metrics["protocol"]
-    sweep_md = [
-        "| source | budget (scenarios) | test ADE@6.4s, mean over draws | std over draws | draws |",
-        "|---|---|---|---|---|",
-    ]
-    for source, points in curves.items():
-        sweep_md += [f"| {source} | {b} | {m:.4f} | {s:.4f} | {n} |" for b, m, s, n in points]
+    sweep_md = sweep_table(curves)[0]
     short = proto["short_scenarios"]
     short_note = (
         "Left out for having fewer windows than the per-scenario count: "
@@ -407,7 +426,7 @@ std over seeds; K_cand = 1 and oracle best-of-{proto["candidates"]}. {short_note
 
 ![data sweep](data_sweep.png)
 
-{chr(10).join(sweep_md)}
+{sweep_md}
 
 ## Per-scenario consistency (seed-averaged scenario-mean ADE@6.4s)
 

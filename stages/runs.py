@@ -24,6 +24,7 @@ import torch
 
 from stages.catalog import MODELS_DIR
 from stages.common import StageError, write_json
+from stages.scores import selected_metrics
 from stages.tracking import Tracker, data_hashes, git_commit
 from stages.windows import WindowSource
 from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, active_cache_dir, read_active
@@ -275,7 +276,8 @@ def train_model(
     write_json(out_dir / METRICS_FILE, summary)
     if run:
         run.log_metrics(
-            {"best_step": result.best_step, "wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"]},
+            {"wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"],
+             **selected_metrics(result.best_step, result.best_val)},
             train_cfg.steps,
         )
         run.log_artifacts(out_dir, "model")

@@ -23,6 +23,7 @@ import stages.runs
 import stages.sweep
 from stages.catalog import model
 from stages.common import StageError
+from stages.scores import EVAL_ONLY_STAGE, test_metrics
 from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
@@ -135,6 +136,40 @@ def test_a_short_test_scenario_is_reported_and_left_out(study, tmp_path, monkeyp
     )
 
 
+def test_each_model_run_carries_its_test_scores_and_a_rerun_updates_them(study, tmp_path, monkeypatch,
+                                                                         mlflow_store):
+    """Other tests here re-run eval on changed copies too: this one compares its own re-run's values."""
+    root, _ = study
+    client = MlflowClient(tracking_uri=mlflow_store)
+    experiment = client.get_experiment_by_name(EXPERIMENT).experiment_id
+    methods = json.loads((root / "data/eval/metrics.json").read_text())["methods"]
+    trained = {m: json.loads((root / model(m).directory / "metrics.json").read_text())["mlflow_run_id"]
+               for m in methods if model(m).stage is not None}
+    data_hash = client.get_run(trained["base"]).data.tags["data.hash"]
+
+    def model_runs() -> dict[str, str]:
+        eval_only = client.search_runs(
+            [experiment], f"tags.stage = '{EVAL_ONLY_STAGE}' and tags.`data.hash` = '{data_hash}'")
+        assert sorted(r.data.tags["model"] for r in eval_only) == ["ctrv", "sft-targeted-blind"]
+        return {**trained, **{r.data.tags["model"]: r.info.run_id for r in eval_only}}
+
+    def history(runs) -> dict[str, list[float]]:
+        return {m: [x.value for x in client.get_metric_history(r, "test/k1/ade_6.4s/mean")]
+                for m, r in runs.items()}
+
+    before = model_runs()
+    assert set(before) == set(methods)
+    first = history(before)
+    copy_workspace(root, tmp_path)
+    run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
+    assert model_runs() == before  # no new run: the same runs, updated
+    for name, values in history(before).items():
+        assert values[:-1] == first[name], name
+    for name, run_id in before.items():
+        logged = client.get_run(run_id).data.metrics
+        assert logged == {**logged, **test_metrics(methods[name])}, name
+
+
 @pytest.mark.parametrize(
     ("missing", "stage"),
     [("fvs-mlp", "dvc repro fvs"), ("sft-general", "dvc repro sft"), ("efficientnet_lite0-*", "repro embed")],
@@ -154,7 +189,10 @@ def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study, mlflow_sto
     assert len(parents) == 1 and len(runs) == 4
     assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {parents[0].info.run_id}
     for r in runs:
-        assert "test/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
+        assert "test/k1/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
+    # the report puts the data-sweep figure and table on the sweep's parent run
+    artifacts = {a.path for a in client.list_artifacts(parents[0].info.run_id, "report")}
+    assert {"report/data_sweep.png", "report/data_sweep.csv", "report/data_sweep.md"} <= artifacts
     skipped = json.loads((root / "data/sweep/general-100-1/metrics.json").read_text())
     assert (
         "not in split.budgets" in skipped["skipped"]

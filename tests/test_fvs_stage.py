@@ -125,7 +125,8 @@ def test_every_model_is_an_mlflow_run_with_params_metrics_and_its_checkpoint(fvs
         assert run.data.params["fvs.lambda_b"] == str(load_params(REPO / "params.yaml").fvs.lambda_b)
         assert {"git.commit", "data.hash", "stage", "sft.init"} <= set(run.data.tags)
         assert len(client.get_metric_history(run.info.run_id, "train/loss")) == metrics[name]["steps"]
-        assert run.data.metrics["best/ade_6.4s"] == pytest.approx(metrics[name]["val"]["ade@6.4s"])
+        assert run.data.metrics["selected/val_ade_6.4s"] == pytest.approx(metrics[name]["val"]["ade@6.4s"])
+        assert run.data.metrics["selected/step"] == metrics[name]["best_step"]
         assert "sft/ade_6.4s" in run.data.metrics and "train/bridge" in run.data.metrics
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "model")}
         assert "model/model.safetensors" in artifacts and "model/config.json" in artifacts
