@@ -10,7 +10,7 @@ in DAG order, as in `dvc repro` — stages like embed and eval use every core an
 Failed tasks are retried with exponential backoff; a failure names the stage and quotes the end of its
 log (`orchestration.log_dir`).
 At the end the study is recorded in MLflow (a `study-flow` run with the eval metrics, dvc.lock and
-the report as artifacts) and its FVS model is registered (pipeline/registry.py).
+the report as artifacts) and its FVS policy is registered as an MLflow Model (pipeline/registry.py).
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def study(root: str = ".", force: list[str] | None = None, record: bool = True) 
 def record_study(root: str, params: Params, results: dict, seconds: float) -> str:
     """The study's MLflow run (eval metrics, dvc.lock, eval and report artifacts) and its registered FVS
     model; returns the registry decision."""
-    from pipeline.registry import register, study_candidate
+    from pipeline.registry import publish, study_candidate
     from stages.tracking import Tracker, flatten, git_commit, tracking_uri
 
     logger = get_run_logger()
@@ -142,8 +142,8 @@ def record_study(root: str, params: Params, results: dict, seconds: float) -> st
         run.log_artifacts(Path(root) / "dvc.lock")
         if (Path(root) / "data/report").is_dir():
             run.log_artifacts(Path(root) / "data/report", "report")
-        decision = register(tracker.client, params.orchestration.registry, candidate,
-                            tags={"study_run_id": run.run_id, "profile": params.profile})
+        decision = publish(root, tracker.client, params.orchestration.registry, candidate,
+                           tags={"study_run_id": run.run_id, "profile": params.profile})
         run.set_tags({"champion.decision": decision.message(), "registry.version": decision.version,
                       "registry.promoted": str(decision.promoted).lower()})
     logger.info(decision.message())

@@ -5,13 +5,16 @@ lower *validation* ADE@6.4s recorded with each model by the fvs stage (`data/mod
 metrics.json` "val": the seeded-noise validation every model is selected on) as a new version of
 `orchestration.registry.model_name`; the alias moves to it only when that validation figure is lower
 than the champion's. The test ADE@6.4s of `data/eval/metrics.json` is logged beside it, for
-information only. Validation figures are compared across versions as recorded: a retraining that
+information only. The version's source is the variant's policy as an MLflow Model (pipeline/policy.py,
+logged on the variant's run as `policy`), so `mlflow.pyfunc.load_model("models:/<name>@<alias>")` drives.
+Validation figures are compared across versions as recorded: a retraining that
 changed the validation split changes what they measure (the version tags name both figures).
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,10 +98,10 @@ def study_candidate(root: str | Path) -> Candidate:
                      test_scores=test_scores)
 
 
-def register(client, cfg: RegistryConfig, candidate: Candidate,
+def register(client, cfg: RegistryConfig, candidate: Candidate, source: str,
              tags: dict[str, str] | None = None) -> Decision:
-    """Register `candidate` as a new version and move the alias if its validation ADE beats the
-    champion's."""
+    """Register `source` (the candidate's MLflow Model: publish logs it) as a new version and move the
+    alias if its validation ADE beats the champion's."""
     from mlflow.exceptions import MlflowException
 
     name = cfg.model_name
@@ -106,7 +109,6 @@ def register(client, cfg: RegistryConfig, candidate: Candidate,
         client.get_registered_model(name)
     except MlflowException:
         client.create_registered_model(name, description="The study's FVS policy (Targeted SFT + FVS)")
-    source = f"{client.get_run(candidate.run_id).info.artifact_uri}/model"
     version_tags = {"variant": candidate.variant, "decided_on": DECIDING_METRIC,
                     "val_ade_6.4s": f"{candidate.val_ade:.6f}",
                     **{f"val_ade_6.4s.{v}": f"{s:.6f}" for v, s in candidate.val_scores.items()},
@@ -133,3 +135,40 @@ def register(client, cfg: RegistryConfig, candidate: Candidate,
         client.set_registered_model_alias(name, cfg.alias, version)
     client.set_model_version_tag(name, version, "champion.decision", decision.message())
     return decision
+
+
+def publish(root: str | Path, client, cfg: RegistryConfig, candidate: Candidate,
+            tags: dict[str, str] | None = None) -> Decision:
+    """Log the candidate's policy as an MLflow Model on its run (pipeline/policy.py) and register it."""
+    from pipeline.policy import log_policy_model
+
+    source = log_policy_model(client, candidate.run_id, root, candidate.variant)
+    return register(client, cfg, candidate, source, tags)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m pipeline.registry [--root DIR]`: register the study's FVS policy after `dvc repro` (the
+    study flow does this itself)."""
+    import argparse
+
+    from stages.tracking import Tracker, git_commit, tracking_uri
+    from truckvla.config import load_params
+
+    parser = argparse.ArgumentParser(prog="python -m pipeline.registry", description=main.__doc__)
+    parser.add_argument("--root", default=".", help="the study's repository (default: the current directory)")
+    root = Path(parser.parse_args(argv).root).resolve()
+    params = load_params(root / "params.yaml")
+    try:
+        candidate = study_candidate(root)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    tracker = Tracker(params.profile, uri=tracking_uri(root))
+    decision = publish(root, tracker.client, params.orchestration.registry, candidate,
+                       tags={"profile": params.profile, **git_commit(root)})
+    print(decision.message())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

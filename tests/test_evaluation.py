@@ -19,6 +19,7 @@ from truckvla.evaluation import (
     ctrv_trajectories,
     k1_scores,
     over_seeds,
+    window_noise,
     window_t0,
 )
 from truckvla.expert import ActionExpert
@@ -96,6 +97,15 @@ def test_candidate_noise_is_shared_across_set_sizes_and_differs_across_seeds():
     assert torch.equal(a, candidate_noise(4, 16, seed=1))
     assert not torch.allclose(a, candidate_noise(4, 16, seed=2))
     assert not torch.allclose(a[:, 0], a[:, 1])
+
+
+def test_a_window_noise_is_its_row_of_the_test_set_noise_whatever_the_set_size():
+    full = candidate_noise(104, 16, seed=3)  # the default profile's test set
+    for i in (0, 1, 17, 103):
+        assert torch.equal(window_noise(3, i, 16), full[i])
+    assert torch.equal(window_noise(3, 5, 1), full[5, :1])
+    with pytest.raises(ValueError, match="noise index must be >= 0"):
+        window_noise(3, -1, 1)
 
 
 def test_one_rollout_serves_the_expert_and_its_residuals_and_matches_best_of():

@@ -25,6 +25,14 @@ def trained_run(tracker, tmp_path, name: str) -> str:
     return run.run_id
 
 
+def source(tracker, cand) -> str:
+    return f"{tracker.client.get_run(cand.run_id).info.artifact_uri}/model"
+
+
+def decide(tracker, cfg, cand):
+    return register(tracker.client, cfg, cand, source(tracker, cand))
+
+
 def candidate(tracker, tmp_path, name, val_ade, test_ade=None):
     return Candidate(variant="fvs-mlp", val_ade=val_ade, run_id=trained_run(tracker, tmp_path, name),
                      val_scores={"fvs-mlp": val_ade, "fvs-transformer": val_ade + 0.1},
@@ -37,16 +45,16 @@ def champion_version(tracker, cfg) -> str:
 
 def test_a_worse_model_does_not_move_the_champion_and_a_better_one_does(tracker, tmp_path, request):
     cfg = RegistryConfig(model_name=f"fvs-{request.node.name}"[:60], alias="champion")
-    first = register(tracker.client, cfg, candidate(tracker, tmp_path, "first", 3.0))
+    first = decide(tracker, cfg, candidate(tracker, tmp_path, "first", 3.0))
     assert first.promoted and first.champion_version is None
     assert champion_version(tracker, cfg) == first.version
 
-    worse = register(tracker.client, cfg, candidate(tracker, tmp_path, "worse", 3.2))
+    worse = decide(tracker, cfg, candidate(tracker, tmp_path, "worse", 3.2))
     assert not worse.promoted
     assert champion_version(tracker, cfg) == first.version
     assert "3.2000" in worse.message() and "3.0000" in worse.message() and "kept" in worse.message()
 
-    better = register(tracker.client, cfg, candidate(tracker, tmp_path, "better", 2.5))
+    better = decide(tracker, cfg, candidate(tracker, tmp_path, "better", 2.5))
     assert better.promoted and better.champion_version == first.version and better.champion_val_ade == 3.0
     assert champion_version(tracker, cfg) == better.version
     assert "2.5000" in better.message() and "3.0000" in better.message() and "moved" in better.message()
@@ -62,10 +70,10 @@ def test_a_worse_model_does_not_move_the_champion_and_a_better_one_does(tracker,
 
 def test_an_equal_score_keeps_the_champion_and_test_figures_never_decide(tracker, tmp_path, request):
     cfg = RegistryConfig(model_name=f"fvs-{request.node.name}"[:60], alias="best")
-    first = register(tracker.client, cfg, candidate(tracker, tmp_path, "first", 2.0, test_ade=5.0))
-    equal = register(tracker.client, cfg, candidate(tracker, tmp_path, "equal", 2.0, test_ade=1.0))
+    first = decide(tracker, cfg, candidate(tracker, tmp_path, "first", 2.0, test_ade=5.0))
+    equal = decide(tracker, cfg, candidate(tracker, tmp_path, "equal", 2.0, test_ade=1.0))
     assert first.promoted and not equal.promoted  # a far better test figure does not move the alias
-    worse_val = register(tracker.client, cfg, candidate(tracker, tmp_path, "worse", 2.1, test_ade=0.5))
+    worse_val = decide(tracker, cfg, candidate(tracker, tmp_path, "worse", 2.1, test_ade=0.5))
     assert not worse_val.promoted
     assert champion_version(tracker, cfg) == first.version
     # Both figures are logged: the deciding validation one and the test one, for information.

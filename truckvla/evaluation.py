@@ -69,6 +69,14 @@ def candidate_noise(n_windows: int, candidates: int, seed: int, horizon: int = N
     return torch.stack(cols, 1)
 
 
+def window_noise(seed: int, index: int, candidates: int) -> Tensor:
+    """[G, 64, 2]: the noise window `index` of a test set gets under `seed` (row `index` of
+    :func:`candidate_noise`; a row does not depend on how many windows follow it)."""
+    if index < 0:
+        raise ValueError(f"noise index must be >= 0, got {index}")
+    return candidate_noise(index + 1, candidates, seed)[index]
+
+
 # ---------------------------------------------------------------------------------------- predictors
 
 

@@ -84,6 +84,7 @@ class FrozenBackbone(ABC):
 
     name: ClassVar[str]
     online: ClassVar[bool] = False  # True: too big to cache; runs inside training/eval (OnlineContext)
+    packages: ClassVar[tuple[str, ...]] = ()  # the pip distributions that ship its code and weights
     n_tokens: int
     dim: int
     input_size: tuple[int, int]  # (H, W) the images must have
