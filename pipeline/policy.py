@@ -75,7 +75,7 @@ def write_policy(root: str | Path, name: str, out: str | Path) -> Path:
 
 def window_request(root: str | Path, window_ids: list[str], **columns):
     """A request frame (truckvla.serving's input) of windows of the study's data/windows, with
-    optional columns (noise_seed, noise_index, candidates: one value for every row)."""
+    optional columns (noise_seed, noise_index, candidates: a value for every row, or one per row)."""
     import pandas as pd
 
     windows = Path(root) / "data/windows"
@@ -91,8 +91,8 @@ def window_request(root: str | Path, window_ids: list[str], **columns):
             stores[row["corpus"]] = read_image_store(image_store(windows, row["corpus"]))
         images = [stores[row["corpus"]][i] for i in row["image_ids"]]
         poses = [list(map(float, row["history"][i : i + 3])) for i in range(0, len(row["history"]), 3)]
-        out.append({**dict(zip(IMAGE_COLUMNS, images, strict=True)), HISTORY: poses, **columns})
-    return pd.DataFrame(out)
+        out.append({**dict(zip(IMAGE_COLUMNS, images, strict=True)), HISTORY: poses})
+    return pd.DataFrame(out).assign(**columns)
 
 
 def first_test_window(root: str | Path) -> str:
