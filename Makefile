@@ -30,6 +30,7 @@ study: $(STAMP)
 	$(DVC) stage list --name-only | grep '^sweep@' | \
 	  xargs -P $(JOBS) -n 1 $(DVC) --wait-for-lock repro --single-item --quiet
 	$(DVC) repro
+	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.registry
 	@echo "Report: data/report/report.md (tables, figures and the paper-vs-this-run claims); make results writes docs/results.md from it."
 	@echo "MLflow UI: $(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath .)/mlflow.db --host 127.0.0.1"
 

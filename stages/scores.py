@@ -11,6 +11,7 @@ search accept them. The eval stage logs every model's test scores on the run tha
 metrics.json "mlflow_run_id"); models eval computes without a training run of their own (CTRV, the
 blind variant of sft-targeted's weights) get one run per data version, found again by its tags, so
 re-running eval updates the same runs (the newest value of a metric is the run's value).
+(`python -m pipeline.backfill` logs both onto the runs of a study tracked before these names existed.)
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from stages.catalog import CATALOG, Model, model
-from stages.tracking import Tracker, metric_name
+from stages.tracking import TrackedRun, Tracker, metric_name
 
 EVAL_ONLY_STAGE = "eval-only"  # the `stage` tag of the runs of models without a training run
 
@@ -56,7 +57,7 @@ def _eval_only_run(tracker: Tracker, m: Model, data_tags: Mapping[str, str], roo
     if m.weights_of is not None:
         tags["weights_of"] = m.weights_of
         tags["weights.run_id"] = model_run_id(model(m.weights_of), root) or "none"
-    return tracker.run_with_tags(m.name, tags, extra_tags=data_tags)
+    return tracker.run_with_tags(m.name, tags, extra_tags=data_tags, params={"model": m.name})
 
 
 def log_test_scores(tracker: Tracker, methods: Mapping[str, Mapping], data_tags: Mapping[str, str],
@@ -64,8 +65,6 @@ def log_test_scores(tracker: Tracker, methods: Mapping[str, Mapping], data_tags:
     """Log each model's eval cells on its run; returns {model: run id}. A training run missing from this
     store (the model was trained against another one) is reported and left out."""
     from mlflow.exceptions import MlflowException
-
-    from stages.tracking import TrackedRun
 
     runs = {}
     for m in CATALOG:
@@ -86,3 +85,4 @@ def log_test_scores(tracker: Tracker, methods: Mapping[str, Mapping], data_tags:
         tracked.flush()
         runs[m.name] = run_id
     return runs
+

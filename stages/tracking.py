@@ -216,16 +216,16 @@ class Tracker:
             tracked.log_params(params)
         return tracked
 
-    def run_with_tags(self, name: str, tags: Mapping[str, str], extra_tags: Mapping[str, str] | None = None
-                      ) -> str:
+    def run_with_tags(self, name: str, tags: Mapping[str, str], extra_tags: Mapping[str, str] | None = None,
+                      params: Mapping[str, Any] | None = None) -> str:
         """The id of the newest run of this experiment carrying every one of `tags`, else of a new
-        FINISHED run `name` with `tags` and `extra_tags` (a run that later calls update, not repeat)."""
+        FINISHED run `name` with `tags`, `extra_tags` and `params` (later calls update it, not repeat it)."""
         query = " and ".join(f"tags.`{k}` = '{v}'" for k, v in tags.items())
         found = self.client.search_runs([self.experiment_id], filter_string=query, max_results=1,
                                         order_by=["attributes.start_time DESC"])
         if found:
             return found[0].info.run_id
-        run = self.start_run(name, tags={**(extra_tags or {}), **tags})
+        run = self.start_run(name, tags={**(extra_tags or {}), **tags}, params=params)
         self.client.set_terminated(run.run_id, status="FINISHED")
         return run.run_id
 
