@@ -62,7 +62,7 @@ class Policy:
                                   f"steps, the policy {settings['sample_steps']}")
         steering = {}
         if kind != "expert":
-            module, meta = load_steering(directory / "steering")
+            module, _ = load_steering(directory / "steering")
             if module.spec.kind != kind:
                 raise CheckpointError(f"{directory}/steering is a {module.spec.kind} module, not {kind}")
             steering = {self.name: module}
