@@ -15,7 +15,7 @@ from stages.catalog import CATALOG
 from stages.common import params
 from stages.report import read_sweep
 from stages.runs import load_inputs
-from stages.scores import log_test_scores, model_run_id, selected_metrics, test_metrics
+from stages.scores import log_test_scores, metrics_on_test, model_run_id, selected_metrics
 from stages.tracking import TrackedRun, Tracker
 
 
@@ -36,7 +36,7 @@ def backfill() -> dict[str, int]:
     members = read_sweep()
     for member in members:
         run = TrackedRun(tracker.client, member["mlflow_run_id"])
-        run.log_metrics(test_metrics({"k1": member["test"]}), member["steps"])
+        run.log_metrics(metrics_on_test({"k1": member["test"]}), member["steps"])
         run.flush()
     return {"selected": selected, "test": len(tested), "sweep members": len(members)}
 

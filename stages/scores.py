@@ -25,7 +25,7 @@ from stages.tracking import TrackedRun, Tracker, metric_name
 
 EVAL_ONLY_STAGE = "eval-only"  # the `stage` tag of the runs of models without a training run
 
-__all__ = ["EVAL_ONLY_STAGE", "log_test_scores", "model_run_id", "selected_metrics", "test_metrics"]
+__all__ = ["EVAL_ONLY_STAGE", "log_test_scores", "metrics_on_test", "model_run_id", "selected_metrics"]
 
 
 def selected_metrics(step: int, val: Mapping[str, float]) -> dict[str, float]:
@@ -35,7 +35,7 @@ def selected_metrics(step: int, val: Mapping[str, float]) -> dict[str, float]:
     return out
 
 
-def test_metrics(cells: Mapping[str, Mapping]) -> dict[str, float]:
+def metrics_on_test(cells: Mapping[str, Mapping]) -> dict[str, float]:
     """{"test/<k>/<metric>/<stat>"} of one model's eval cells {k: {metric: {"mean", "std"}}} (cells that
     are not metric tables, e.g. CTRV's "deterministic" flag, are not metrics)."""
     return {f"test/{k}/{metric_name(m)}/{stat}": float(value)
@@ -81,7 +81,7 @@ def log_test_scores(tracker: Tracker, methods: Mapping[str, Mapping], data_tags:
                       "are only in data/eval/metrics.json")
                 continue
         tracked = TrackedRun(tracker.client, run_id)
-        tracked.log_metrics(test_metrics(methods[m.name]), 0)
+        tracked.log_metrics(metrics_on_test(methods[m.name]), 0)
         tracked.flush()
         runs[m.name] = run_id
     return runs

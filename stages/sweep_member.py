@@ -14,7 +14,7 @@ from pathlib import Path
 from stages.catalog import BASE
 from stages.common import StageError, write_json
 from stages.runs import METRICS_FILE, init_from, load_inputs, split_windows, train_model
-from stages.scores import test_metrics
+from stages.scores import metrics_on_test
 from stages.tracking import TrackedRun, Tracker
 from truckvla.config import Params
 from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores
@@ -102,7 +102,7 @@ def train_member(p: Params, source: str, budget: int, draw: int, out_dir: Path) 
     )
     write_json(out_dir / METRICS_FILE, summary)
     tracked = TrackedRun(tracker.client, summary["mlflow_run_id"])
-    tracked.log_metrics(test_metrics({"k1": test_scores}), p.sft.train.steps)
+    tracked.log_metrics(metrics_on_test({"k1": test_scores}), p.sft.train.steps)
     tracked.set_tags({"sweep.source": source, "sweep.budget": str(budget), "sweep.draw": str(draw)})
     tracked.flush()
     ade = test_scores["ade@6.4s"]

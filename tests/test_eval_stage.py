@@ -23,7 +23,7 @@ import stages.runs
 import stages.sweep
 from stages.catalog import model
 from stages.common import StageError
-from stages.scores import EVAL_ONLY_STAGE, test_metrics
+from stages.scores import EVAL_ONLY_STAGE, metrics_on_test
 from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
@@ -167,7 +167,7 @@ def test_each_model_run_carries_its_test_scores_and_a_rerun_updates_them(study, 
         assert values[:-1] == first[name], name
     for name, run_id in before.items():
         logged = client.get_run(run_id).data.metrics
-        assert logged == {**logged, **test_metrics(methods[name])}, name
+        assert logged == {**logged, **metrics_on_test(methods[name])}, name
 
 
 @pytest.mark.parametrize(

@@ -33,7 +33,7 @@ from safetensors import safe_open
 from pipeline.policy import window_request, write_policy
 from pipeline.registry import study_candidate
 from stages.catalog import CATALOG, model
-from stages.scores import EVAL_ONLY_STAGE, test_metrics
+from stages.scores import EVAL_ONLY_STAGE, metrics_on_test
 from stages.tracking import DB_FILE, experiment_name, metric_name
 from truckvla.config import load_params
 from truckvla.policy import POLICY_FILE, Policy
@@ -113,7 +113,7 @@ def test_a_tracking_server_compares_every_model_on_its_selected_checkpoint_and_t
                 assert len(found) == 1, m.name
                 run = scored[found[0]["info"]["run_id"]]
             logged = {x["key"]: float(x["value"]) for x in run["data"]["metrics"]}
-            for key, value in test_metrics(methods[m.name]).items():
+            for key, value in metrics_on_test(methods[m.name]).items():
                 assert same(logged[key], value), (m.name, key)
             if m.stage is None:
                 assert not any(k.startswith("selected/") for k in logged), m.name
