@@ -6,7 +6,9 @@
   a run; the sweep's parent carries the data-sweep figure and its members their test ADE;
 * `python -m pipeline.registry` (what `make study` runs after `dvc repro`) registers the champion, and
   `mlflow.pyfunc.load_model("models:/truckvla-fvs@champion")` predicts the eval stage's rollouts;
-* `mlflow models serve` on a loopback port answers `/invocations` with the same trajectory.
+* `mlflow models serve` on a loopback port answers `/invocations` with the same trajectory;
+* `python -m pipeline.backfill` (on a copy) updates runs and makes none; `python -m pipeline.screenshot`
+  takes the comparison view.
 
 Registering adds to the study's store only the registered model and the `policy` artifact of the
 champion's run (what `make study` leaves); nothing DVC tracks changes.
@@ -18,6 +20,7 @@ import base64
 import json
 import math
 import os
+import shutil
 import sys
 import time
 import urllib.error
@@ -27,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mlflow.tracking import MlflowClient
 from pipeline_helpers import free_port, sh, spawn, stop, wait_for_http
 from safetensors import safe_open
 
@@ -233,3 +237,36 @@ def test_mlflow_models_serve_answers_an_invocation_with_the_trajectory(study, ch
         stop(server)
     assert server.poll() is not None
     print(f"mlflow models serve: up in {up:.1f} s, one window in {latency * 1000:.0f} ms")
+
+
+@pytest.mark.slow
+def test_a_backfill_updates_the_runs_of_a_study_and_makes_none(study, tmp_path):
+    copy = tmp_path / "study"
+    shutil.copytree(study, copy, ignore=shutil.ignore_patterns("mlruns", "raw", ".dvc"))
+    client = MlflowClient(tracking_uri=store(copy))
+    experiment = client.get_experiment_by_name(experiment_name(load_params(copy / "params.yaml").profile))
+
+    def runs() -> dict[str, dict[str, float]]:
+        found = client.search_runs([experiment.experiment_id], max_results=1000)
+        return {r.info.run_id: r.data.metrics for r in found}
+
+    before = runs()
+    out = sh([sys.executable, "-m", "pipeline.backfill"], cwd=copy).stdout
+    assert f"selected: {sum(m.stage is not None for m in CATALOG)} runs, test: {len(CATALOG)} runs" in out
+    after = runs()
+    assert after.keys() == before.keys()  # no new run
+    for run_id, metrics in before.items():
+        changed = {k for k in metrics if k.startswith(("selected/", "test/"))
+                   and not same(after[run_id][k], metrics[k])}
+        assert not changed, (run_id, changed)  # the same values, logged again
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs chromium (apt-get install chromium)")
+def test_the_screenshot_of_the_comparison_view_is_taken(study, tmp_path):
+    out = tmp_path / "compare.png"
+    sh([sys.executable, "-m", "pipeline.screenshot", "-o", str(out)], cwd=study, timeout=600)
+    png = out.read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000  # a rendered page, not a blank one
+    width, height = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
+    assert width == 1500 and height > 600
