@@ -7,8 +7,8 @@ metrics.json` "val": the seeded-noise validation every model is selected on) as 
 than the champion's. The test ADE@6.4s of `data/eval/metrics.json` is logged beside it, for
 information only. The version's source is the variant's policy as an MLflow Model (pipeline/policy.py,
 logged on the variant's run as `policy`), so `mlflow.pyfunc.load_model("models:/<name>@<alias>")` drives.
-Validation figures are compared across versions as recorded: a retraining that
-changed the validation split changes what they measure (the version tags name both figures).
+Validation figures are compared across versions as recorded: a retraining that changed the validation
+split changes what they measure (the version tags name both figures).
 """
 
 from __future__ import annotations
