@@ -99,6 +99,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/runs.py
+      - stages/scores.py
       - stages/tracking.py
       - stages/windows.py
       - truckvla/__init__.py
@@ -135,6 +136,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/runs.py
+      - stages/scores.py
       - stages/sft.py
       - stages/tracking.py
       - stages/windows.py
@@ -177,6 +179,7 @@ stages:
       - stages/common.py
       - stages/fvs.py
       - stages/runs.py
+      - stages/scores.py
       - stages/tracking.py
       - stages/windows.py
       - truckvla/__init__.py
@@ -226,6 +229,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/runs.py
+      - stages/scores.py
       - stages/sweep.py
       - stages/sweep_member.py
       - stages/tracking.py
@@ -273,6 +277,7 @@ stages:
       - stages/common.py
       - stages/eval.py
       - stages/runs.py
+      - stages/scores.py
       - stages/tracking.py
       - stages/windows.py
       - truckvla/__init__.py

@@ -15,7 +15,8 @@ import sys
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from pipeline_helpers import study_runs
+from mlflow.tracking import MlflowClient
+from pipeline_helpers import SMOKE_EXPERIMENT, study_runs, study_store
 
 import stages.eval
 import stages.fvs
@@ -25,6 +26,7 @@ import stages.score
 from pipeline.dvc import log_path
 from stages.catalog import model
 from stages.common import StageError
+from stages.scores import EVAL_ONLY_STAGE, metrics_on_test
 from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
@@ -144,6 +146,47 @@ def test_a_short_test_scenario_is_reported_and_left_out(study, tmp_path, monkeyp
     )
 
 
+def test_each_model_run_carries_its_test_scores_and_a_rerun_updates_them(smoke_study, tmp_path, monkeypatch):
+    """The study's eval logged every method's test scores on that model's own run (CTRV and the blind
+    variant on eval-only runs); eval re-run in a copy of the study, on the copy's store, updates those
+    same runs instead of making new ones."""
+    root = smoke_study.copy(tmp_path / "repo")
+    client = MlflowClient(tracking_uri=study_store(root))
+    experiment = client.get_experiment_by_name(SMOKE_EXPERIMENT).experiment_id
+    methods = json.loads((root / "data/eval/metrics.json").read_text())["methods"]
+    trained = {m: json.loads((root / model(m).directory / "metrics.json").read_text())["mlflow_run_id"]
+               for m in methods if model(m).stage is not None}
+    data_hash = client.get_run(trained["base"]).data.tags["data.hash"]
+
+    def model_runs() -> dict[str, str]:
+        eval_only = client.search_runs(
+            [experiment], f"tags.stage = '{EVAL_ONLY_STAGE}' and tags.`data.hash` = '{data_hash}'")
+        assert sorted(r.data.tags["model"] for r in eval_only) == ["ctrv", "sft-targeted-blind"]
+        return {**trained, **{r.data.tags["model"]: r.info.run_id for r in eval_only}}
+
+    def history(runs) -> dict[str, list[float]]:
+        return {m: [x.value for x in client.get_metric_history(r, "test/k1/ade_6.4s/mean")]
+                for m, r in runs.items()}
+
+    before = model_runs()
+    assert set(before) == set(methods)
+    first = history(before)
+    for name, run_id in before.items():
+        logged = client.get_run(run_id).data.metrics
+        assert logged == {**logged, **metrics_on_test(methods[name])}, name
+    monkeypatch.chdir(root)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", study_store(root))
+    monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", SMOKE_EXPERIMENT)
+    monkeypatch.setattr(sys, "argv", ["eval"])
+    stages.eval.main()
+    assert model_runs() == before  # no new run: the same runs, updated
+    for name, values in history(before).items():
+        assert values[:-1] == first[name] and len(values) == len(first[name]) + 1, name
+    for name, run_id in before.items():
+        logged = client.get_run(run_id).data.metrics
+        assert logged == {**logged, **metrics_on_test(methods[name])}, name
+
+
 @pytest.mark.parametrize(
     ("missing", "stage"),
     [("fvs-mlp", "dvc repro fvs"), ("sft-general", "dvc repro sft"), ("efficientnet_lite0-*", "repro embed")],
@@ -158,12 +201,15 @@ def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study):
     root, _ = study
     p = load_params(root / "params.yaml")
     runs, _ = study_runs(root, "sweep")
-    parents, _ = study_runs(root, "sweep-parent")
+    parents, client = study_runs(root, "sweep-parent")
     trained = len(p.split.sources) * len(p.split.budgets) * p.split.draws  # smoke: budgets 2 and 10
     assert len(parents) == 1 and len(runs) == trained == 12
     assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {parents[0].info.run_id}
     for r in runs:
-        assert "test/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
+        assert "test/k1/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
+    # the report puts the data-sweep figure and table on the sweep's parent run
+    artifacts = {a.path for a in client.list_artifacts(parents[0].info.run_id, "report")}
+    assert {"report/data_sweep.png", "report/data_sweep.csv", "report/data_sweep.md"} <= artifacts
     skipped = json.loads((root / "data/sweep/general-100-1/metrics.json").read_text())
     assert (
         "not in split.budgets" in skipped["skipped"]
