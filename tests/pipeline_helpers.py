@@ -56,6 +56,27 @@ def study_runs(root: Path, *stages: str) -> list:
     return [r for r in runs if r.data.tags.get("stage") in stages], client
 
 
+def get_json(endpoint: str, timeout_s: float = 30, **query) -> dict:
+    """GET a REST endpoint with `query` as its query string; the JSON answer."""
+    import json
+    import urllib.parse
+    import urllib.request
+
+    with urllib.request.urlopen(f"{endpoint}?{urllib.parse.urlencode(query)}", timeout=timeout_s) as response:
+        return json.loads(response.read())
+
+
+def post_json(endpoint: str, body: dict, timeout_s: float = 30) -> dict:
+    """POST `body` as JSON to a REST endpoint; the JSON answer."""
+    import json
+    import urllib.request
+
+    request = urllib.request.Request(endpoint, data=json.dumps(body).encode(),
+                                     headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(request, timeout=timeout_s) as response:
+        return json.loads(response.read())
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

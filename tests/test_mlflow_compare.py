@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
-from pipeline_helpers import free_port, sh, spawn, stop, wait_for_http
+from pipeline_helpers import free_port, get_json, post_json, sh, spawn, stop, wait_for_http
 from safetensors import safe_open
 
 from pipeline.policy import window_request, write_policy
@@ -46,18 +46,6 @@ from truckvla.serving import read_request
 
 FP16_TOLERANCE_M = 0.01  # eval reads the backbone's tokens from the fp16 cache; the policy runs it live
 BIN = Path(sys.executable).parent
-
-
-def get(endpoint: str, **query) -> dict:
-    with urllib.request.urlopen(f"{endpoint}?{urllib.parse.urlencode(query)}", timeout=30) as response:
-        return json.loads(response.read())
-
-
-def post(endpoint: str, body: dict) -> dict:
-    request = urllib.request.Request(endpoint, data=json.dumps(body).encode(),
-                                     headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(request, timeout=60) as response:
-        return json.loads(response.read())
 
 
 def eval_rollouts(root: Path, name: str) -> tuple[list[str], np.ndarray]:
@@ -99,12 +87,13 @@ def test_a_tracking_server_compares_every_model_on_its_selected_checkpoint_and_t
     api = f"http://127.0.0.1:{port}/api/2.0/mlflow"
     try:
         wait_for_http(f"http://127.0.0.1:{port}/health", 120, server)
-        experiment = get(f"{api}/experiments/get-by-name", experiment_name=experiment_name(params.profile))
+        experiment = get_json(f"{api}/experiments/get-by-name",
+                              experiment_name=experiment_name(params.profile))
         experiment_id = experiment["experiment"]["experiment_id"]
 
         def search(filter_string: str) -> list[dict]:
             body = {"experiment_ids": [experiment_id], "filter": filter_string, "max_results": 1000}
-            return post(f"{api}/runs/search", body).get("runs", [])
+            return post_json(f"{api}/runs/search", body, timeout_s=60).get("runs", [])
 
         # Run search accepts the names: every model of the catalog, and the sweep members, have test scores.
         scored = {r["info"]["run_id"]: r for r in search("metrics.`test/k1/ade_6.4s/mean` > 0")}
@@ -127,7 +116,7 @@ def test_a_tracking_server_compares_every_model_on_its_selected_checkpoint_and_t
             assert logged["selected/val_fde_6.4s"] == pytest.approx(summary["val"]["fde@6.4s"], rel=1e-9)
             assert logged["selected/step"] == summary["best_step"]
             # The validation curve is the run's history, one value per validation, selection among them.
-            curve = get(f"{api}/metrics/get-history", run_id=run["info"]["run_id"],
+            curve = get_json(f"{api}/metrics/get-history", run_id=run["info"]["run_id"],
                         metric_key=metric_name("val/ade@6.4s"), max_results=1000)["metrics"]
             by_step = {int(x.get("step", 0)): float(x["value"]) for x in curve}
             assert by_step == pytest.approx({h["step"]: h["ade@6.4s"] for h in summary["history"]}, rel=1e-9)
@@ -136,7 +125,7 @@ def test_a_tracking_server_compares_every_model_on_its_selected_checkpoint_and_t
         # The sweep: the parent carries the figure and table, each member its own test ADE.
         parents = search("tags.stage = 'sweep-parent'")
         assert len(parents) == 1
-        listed = get(f"{api}/artifacts/list", run_id=parents[0]["info"]["run_id"], path="report")
+        listed = get_json(f"{api}/artifacts/list", run_id=parents[0]["info"]["run_id"], path="report")
         assert {"report/data_sweep.png", "report/data_sweep.csv"} <= {f["path"] for f in listed["files"]}
         members = search("tags.stage = 'sweep'")
         assert members
@@ -222,16 +211,16 @@ def test_mlflow_models_serve_answers_an_invocation_with_the_trajectory(study, ch
         wait_for_http(f"{base}/ping", 180, server)
         up = time.perf_counter() - start
         body = serving_body(window_request(study, [ids[2]], noise_index=2))
-        post(f"{base}/invocations", body)  # the first call loads the backbone's kernels
+        post_json(f"{base}/invocations", body)  # the first call loads the backbone's kernels
         start = time.perf_counter()
-        answer = post(f"{base}/invocations", body)
+        answer = post_json(f"{base}/invocations", body)
         latency = time.perf_counter() - start
         trajectory = np.asarray(answer["predictions"], dtype=np.float32)
         assert trajectory.shape == (1, 1, 64, 3)
         assert np.abs(trajectory[0, 0] - rollouts[2]).max() < FP16_TOLERANCE_M
         bad = serving_body(window_request(study, [ids[2]]).assign(history=[[[0.0, 0.0, 0.0]] * 3]))
         with pytest.raises(urllib.error.HTTPError) as refused:
-            post(f"{base}/invocations", bad)
+            post_json(f"{base}/invocations", bad)
         assert "column history: expected 16 finite poses" in refused.value.read().decode()
     finally:
         stop(server)

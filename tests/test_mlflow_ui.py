@@ -1,7 +1,6 @@
 """The MLflow UI over the study's sqlite store: a real `mlflow ui` on a free loopback port serves the
 study's runs, their metrics, the registered champion and the report artifact through its REST API."""
 
-import json
 import os
 import sys
 import time
@@ -9,22 +8,10 @@ import urllib.parse
 import urllib.request
 
 import pytest
-from pipeline_helpers import free_port, spawn, stop, wait_for_http
+from pipeline_helpers import free_port, get_json, post_json, spawn, stop, wait_for_http
 
 from stages.tracking import experiment_name, tracking_uri
 from truckvla.config import load_params
-
-
-def get(endpoint: str, **query) -> dict:
-    with urllib.request.urlopen(f"{endpoint}?{urllib.parse.urlencode(query)}", timeout=30) as response:
-        return json.loads(response.read())
-
-
-def post(endpoint: str, body: dict) -> dict:
-    request = urllib.request.Request(endpoint, data=json.dumps(body).encode(),
-                                     headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(request, timeout=30) as response:
-        return json.loads(response.read())
 
 
 @pytest.mark.slow
@@ -41,16 +28,18 @@ def test_the_mlflow_ui_serves_the_study_runs_metrics_champion_and_report(smoke_s
     try:
         wait_for_http(f"{base}/health", 90, ui)
         api = f"{base}/api/2.0/mlflow"
-        experiment = get(f"{api}/experiments/get-by-name", experiment_name=experiment_name(params.profile))
+        experiment = get_json(f"{api}/experiments/get-by-name",
+                              experiment_name=experiment_name(params.profile))
         experiment_id = experiment["experiment"]["experiment_id"]
-        runs = post(f"{api}/runs/search", {"experiment_ids": [experiment_id], "max_results": 1000})["runs"]
+        search = {"experiment_ids": [experiment_id], "max_results": 1000}
+        runs = post_json(f"{api}/runs/search", search)["runs"]
         by_name = {run["info"]["run_name"]: run for run in reversed(runs)}  # newest first: the newest wins
         assert {"study-flow", "base", "sft-targeted", "fvs-mlp", "fvs-transformer"} <= set(by_name)
 
         # A training run's loss curve: a metric with one value per logged step.
         fvs = by_name["fvs-mlp"]
         assert "train/loss" in {m["key"] for m in fvs["data"]["metrics"]}
-        history = get(f"{api}/metrics/get-history", run_id=fvs["info"]["run_id"],
+        history = get_json(f"{api}/metrics/get-history", run_id=fvs["info"]["run_id"],
                       metric_key="train/loss")["metrics"]
         assert len(history) > 1 and len({m["step"] for m in history}) == len(history)
 
@@ -60,10 +49,10 @@ def test_the_mlflow_ui_serves_the_study_runs_metrics_champion_and_report(smoke_s
         assert study_metrics["study_s"] > 0 and any(k.startswith("stage_s/") for k in study_metrics)
         tags = {t["key"]: t["value"] for t in study["data"]["tags"]}
         assert tags["champion.decision"] == smoke_study.result["decision"]
-        listed = get(f"{api}/artifacts/list", run_id=study["info"]["run_id"])
+        listed = get_json(f"{api}/artifacts/list", run_id=study["info"]["run_id"])
         assert "dvc.lock" in {f["path"] for f in listed["files"]}
         if (root / "data/report/report.md").is_file():
-            report = get(f"{api}/artifacts/list", run_id=study["info"]["run_id"], path="report")
+            report = get_json(f"{api}/artifacts/list", run_id=study["info"]["run_id"], path="report")
             assert "report/report.md" in {f["path"] for f in report["files"]}
             query = urllib.parse.urlencode({"path": "report/report.md", "run_uuid": study["info"]["run_id"]})
             with urllib.request.urlopen(f"{base}/get-artifact?{query}", timeout=30) as response:
@@ -71,7 +60,7 @@ def test_the_mlflow_ui_serves_the_study_runs_metrics_champion_and_report(smoke_s
 
         # The registry: the champion alias points at a version of the study's FVS model.
         registry = params.orchestration.registry
-        champion = get(f"{api}/registered-models/alias", name=registry.model_name, alias=registry.alias)
+        champion = get_json(f"{api}/registered-models/alias", name=registry.model_name, alias=registry.alias)
         fvs_runs = {r["info"]["run_id"] for r in runs
                     if r["info"]["run_name"] in ("fvs-mlp", "fvs-transformer")}
         assert champion["model_version"]["run_id"] in fvs_runs
