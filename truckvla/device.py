@@ -3,9 +3,9 @@ of a CPU run and a GPU run of the same seeds equal to float tolerance.
 
 * Every random draw (training noise, flow times, validation and evaluation noise) is made on the CPU by
   a seeded ``torch.Generator`` and then moved (:func:`randn`), so both devices see the same noise.
-* Contexts are preloaded onto the device once per window set (``training.Preloaded``): the cached
-  corpus is ~20 KB a window, so even the paper profile's ~75k windows fit a GPU and no batch is copied
-  per step.
+* Contexts are loaded onto the device once per window set (``training.Preloaded``) when they fit
+  ``training.PRELOAD_MAX_BYTES`` (the default profile's do), else read per batch with the next batch
+  prefetched on a thread into pinned memory.
 * Checkpoints and results are moved back to the CPU before they are written.
 * ``compute.amp`` turns on bf16 autocast for forward passes on CUDA; it changes the numbers at bf16
   precision and is off by default.
