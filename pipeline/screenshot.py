@@ -13,7 +13,6 @@ import base64
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -23,6 +22,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+from pipeline.processes import spawn, stop
 from stages.catalog import CATALOG
 from stages.scores import EVAL_ONLY_STAGE, model_run_id
 from stages.tracking import DB_FILE, Tracker, experiment_name
@@ -71,21 +71,6 @@ def _wait(url: str, process: subprocess.Popen, what: str) -> bytes:
         except OSError:
             time.sleep(0.5)
     raise SystemExit(f"error: {what} did not answer within {START_S} s")
-
-
-def _spawn(args: list[str], cwd: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen(args, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True, **kw)
-
-
-def _stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=10)
 
 
 class _Page:
@@ -159,15 +144,15 @@ def screenshot(root: Path, out: Path, size: tuple[int, int] = (1500, 1000)) -> P
     experiment, runs = model_runs(root)
     port, devtools = _free_port(), _free_port()
     with tempfile.TemporaryDirectory() as tmp:
-        ui = _spawn([str(Path(sys.executable).parent / "mlflow"), "ui", "--workers", "1",
-                     "--backend-store-uri", store(root), "--host", "127.0.0.1", "--port", str(port)], tmp,
-                    env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
+        ui = spawn([str(Path(sys.executable).parent / "mlflow"), "ui", "--workers", "1",
+                    "--backend-store-uri", store(root), "--host", "127.0.0.1", "--port", str(port)], cwd=tmp,
+                   env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
         browser = None
         try:
             _wait(f"http://127.0.0.1:{port}/health", ui, "mlflow ui")
-            browser = _spawn([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-                              f"--user-data-dir={tmp}/chromium", f"--window-size={size[0]},{size[1]}",
-                              f"--remote-debugging-port={devtools}", "about:blank"], tmp)
+            browser = spawn([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                             f"--user-data-dir={tmp}/chromium", f"--window-size={size[0]},{size[1]}",
+                             f"--remote-debugging-port={devtools}", "about:blank"], cwd=tmp)
             targets = json.loads(_wait(f"http://127.0.0.1:{devtools}/json/list", browser, "chromium"))
             ws_url = next(t["webSocketDebuggerUrl"] for t in targets if t["type"] == "page")
             page = {"runs": json.dumps(runs), "experiments": json.dumps([experiment])}
@@ -176,8 +161,8 @@ def screenshot(root: Path, out: Path, size: tuple[int, int] = (1500, 1000)) -> P
                 _capture(ws_url, f"http://127.0.0.1:{port}/#/compare-runs?{query}"), CAPTURE_S))
         finally:
             if browser is not None:
-                _stop(browser)
-            _stop(ui)
+                stop(browser)
+            stop(ui)
     out.write_bytes(png)
     return out
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from pipeline.processes import spawn, stop  # noqa: F401  (the servers the tests start)
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE_EXPERIMENT = "truckvla-smoke"  # stages.tracking.experiment_name("smoke"): the smoke study's runs
@@ -96,23 +97,3 @@ def wait_for_http(url: str, timeout_s: float, process: subprocess.Popen | None =
         except OSError:
             time.sleep(0.5)
     raise TimeoutError(f"{url} did not answer within {timeout_s} s")
-
-
-def spawn(args: list[str], log: Path, **kw) -> subprocess.Popen:
-    """A server in its own process group, its output in `log`."""
-    with log.open("w") as out:  # the child keeps its own copy of the descriptor
-        return subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, **kw)
-
-
-def stop(process: subprocess.Popen) -> None:
-    """Stop a server we started, by its pid (and its process group: servers fork workers)."""
-    import signal
-
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=10)

@@ -76,6 +76,13 @@ def workspace(tmp_path_factory):
     return root, rows
 
 
+def without_score(root, tmp_path):
+    """A copy of the workspace without the score stage's outputs."""
+    copy = tmp_path / "ws"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    return copy
+
+
 def _run(root, monkeypatch):
     monkeypatch.chdir(root)
     stages.score.main()
@@ -116,8 +123,7 @@ def test_the_score_stage_is_deterministic(workspace, monkeypatch):
 
 def test_missing_eval_trajectories_name_the_file_and_the_fix(workspace, monkeypatch, tmp_path):
     root, _ = workspace
-    copy = tmp_path / "ws"
-    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    copy = without_score(root, tmp_path)
     (copy / "data/eval/trajectories.safetensors").unlink()
     monkeypatch.chdir(copy)
     with pytest.raises(StageError, match=r"trajectories.safetensors is missing: run the eval stage"):
@@ -126,8 +132,7 @@ def test_missing_eval_trajectories_name_the_file_and_the_fix(workspace, monkeypa
 
 def test_a_model_name_outside_the_catalog_is_refused(workspace, monkeypatch, tmp_path):
     root, rows = workspace
-    copy = tmp_path / "ws"
-    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    copy = without_score(root, tmp_path)
     ids = json.dumps([r["window_id"] for r in rows])
     path = copy / "data/eval/trajectories.safetensors"
     save_file({"my-model@seed0": torch.zeros(len(rows), 64, 3)}, str(path), metadata={"window_ids": ids})
@@ -138,8 +143,7 @@ def test_a_model_name_outside_the_catalog_is_refused(workspace, monkeypatch, tmp
 
 def test_eval_windows_that_are_no_test_windows_name_the_stage_to_rerun(workspace, monkeypatch, tmp_path):
     root, rows = workspace
-    copy = tmp_path / "ws"
-    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    copy = without_score(root, tmp_path)
     table = pq.read_table(copy / "data/windows/windows.parquet").to_pylist()
     pq.write_table(pa.Table.from_pylist(table[1:]), copy / "data/windows/windows.parquet")
     monkeypatch.chdir(copy)
@@ -149,8 +153,7 @@ def test_eval_windows_that_are_no_test_windows_name_the_stage_to_rerun(workspace
 
 def test_a_plan_with_nan_waypoints_is_listed_and_the_rest_is_scored(workspace, monkeypatch, tmp_path):
     root, rows = workspace
-    copy = tmp_path / "ws"
-    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("score"))
+    copy = without_score(root, tmp_path)
     path = copy / "data/eval/trajectories.safetensors"
     tensors = load_file(str(path))
     j = next(i for i, r in enumerate(rows) if not r["scenario_id"].startswith("fleet"))
