@@ -34,18 +34,25 @@ class StageGraph:
     order: tuple[str, ...]  # DVC addresses (a matrix member reads sweep@targeted-2-0), upstream first
     upstream: dict[str, tuple[str, ...]]  # stage -> the stages whose outputs it depends on
 
-    def steps(self) -> list[tuple[str, ...]]:
-        """The stages in order, cut into steps that run one after the other: the members of one matrix
-        group (the sweep) form one step, every other stage is a step of its own."""
-        steps: list[list[str]] = []
-        for stage in self.order:
-            group = stage.split("@", 1)[0] + "@" if "@" in stage else None
-            last = steps[-1] if steps else []
-            if group and last and last[0].startswith(group) and not set(self.upstream[stage]) & set(last):
-                last.append(stage)
-            else:
-                steps.append([stage])
-        return [tuple(step) for step in steps]
+    def depth(self) -> dict[str, int]:
+        """Stage -> the number of stages on its longest path to the end of the graph (0 for a last stage):
+        the flow starts the ready stage with the most work behind it first (critical path first)."""
+        downstream: dict[str, list[str]] = {s: [] for s in self.order}
+        for stage, deps in self.upstream.items():
+            for dep in deps:
+                downstream[dep].append(stage)
+        depth: dict[str, int] = {}
+        for stage in reversed(self.order):  # every downstream stage comes later in the order
+            depth[stage] = max((depth[d] + 1 for d in downstream[stage]), default=0)
+        return depth
+
+    def downstream_of(self, stage: str) -> set[str]:
+        """Every stage that depends on `stage`, directly or through others."""
+        below: set[str] = set()
+        for other in self.order[self.order.index(stage) + 1:]:
+            if any(u == stage or u in below for u in self.upstream[other]):
+                below.add(other)
+        return below
 
     def independent_groups(self) -> dict[str, tuple[str, ...]]:
         """Matrix/foreach groups (the part of an address before '@') -> their members."""

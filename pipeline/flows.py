@@ -3,12 +3,13 @@
   python -m pipeline.flows study [--profile smoke] [--task-runner threads|dask] [--root DIR]
 
 Each task runs `dvc --wait-for-lock repro --single-item <stage>` (pipeline/dvc.py), so DVC decides
-what is stale and the flow leaves the same `dvc.lock` as `dvc repro`. The stages and their order come
-from DVC itself. The members of a matrix stage (the sweep) fan out at once on the task runner (threads,
-or a Dask cluster through prefect-dask; `orchestration` in params.yaml); every other stage runs alone,
-in DAG order, as in `dvc repro` — stages like embed and eval use every core and must not share them.
-Failed tasks are retried with exponential backoff; a failure names the stage and quotes the end of its
-log (`orchestration.log_dir`).
+what is stale and the flow leaves the same `dvc.lock` as `dvc repro`. The stages and their edges come
+from DVC itself. A stage starts as soon as every stage it depends on has finished, with as many stage
+tasks in flight as the task runner has workers (threads, or a Dask cluster through prefect-dask;
+`orchestration` in params.yaml): the sweep's members fill the workers around the SFT -> FVS -> eval
+chain instead of waiting for it. Among ready stages the one with the longest path still behind it
+starts first. Failed tasks are retried with exponential backoff; a failure names the stage and quotes
+the end of its log (`orchestration.log_dir`), and only the stages downstream of it are not run.
 At the end the study is recorded in MLflow (a `study-flow` run with the eval metrics, dvc.lock and
 the report as artifacts) and its FVS policy is registered as an MLflow Model (pipeline/registry.py).
 """
@@ -23,9 +24,12 @@ import re
 import socket
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
+from prefect.context import FlowRunContext
+from prefect.futures import as_completed
 from prefect.runtime import task_run
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
@@ -71,6 +75,14 @@ def task_runner(cfg: OrchestrationConfig, kind: str | None = None):
     )
 
 
+def stages_at_once(cfg: OrchestrationConfig, runner) -> int | None:
+    """Stage tasks the flow keeps in flight: the runner's workers, so that it, not the runner's queue,
+    picks which ready stage starts next (None: an existing Dask cluster gets every ready stage)."""
+    if isinstance(runner, ThreadPoolTaskRunner):
+        return cfg.max_workers
+    return None if cfg.dask.address else cfg.dask.n_workers
+
+
 @task(name="dvc-repro", task_run_name="{stage}")
 def repro_stage(root: str, stage: str, log_dir: str, force: bool = False) -> dict:
     result = repro(root, stage, log_dir, force=force, attempt=task_run.run_count)
@@ -94,24 +106,35 @@ def study(root: str = ".", force: list[str] | None = None, record: bool = True) 
                                           retry_delay_seconds=exponential_backoff(cfg.retry_delay_s))
     for group, members in graph.independent_groups().items():
         logger.info("%s: %d members fan out on the task runner", group, len(members))
+    limit = stages_at_once(cfg, FlowRunContext.get().task_runner)
+    depth, position = graph.depth(), {s: i for i, s in enumerate(graph.order)}
+    waiting = sorted(graph.order, key=lambda s: (-depth[s], "@" in s, position[s]))
+    running: dict = {}  # future -> stage
+    results, failures, not_run = {}, [], []
     start = time.perf_counter()
-    results, failures, skipped = {}, [], []
-    for step in graph.steps():
-        ready = [s for s in step if all(u in results for u in graph.upstream[s])]
-        skipped += [s for s in step if s not in ready]
-        futures = {s: stage_task.submit(root, s, cfg.log_dir, force=s in (force or ())) for s in ready}
-        for stage, future in futures.items():
-            future.wait()  # sets the final state (a Dask future's state is otherwise read back from the API)
-            if future.state.is_completed():
-                results[stage] = future.result()
-            else:
-                error = future.result(raise_on_failure=False)
-                failures.append(str(error) if isinstance(error, StageFailed)
-                                else f"stage '{stage}': {error!r}")
+    while waiting or running:
+        for stage in [s for s in waiting if all(u in results for u in graph.upstream[s])]:
+            if limit is not None and len(running) >= limit:
+                break
+            waiting.remove(stage)
+            running[stage_task.submit(root, stage, cfg.log_dir, force=stage in (force or ()))] = stage
+        with closing(as_completed(list(running))) as finished:
+            future = next(finished)
+        stage = running.pop(future)
+        future.wait()  # sets the final state (a Dask future's state is otherwise read back from the API)
+        if future.state.is_completed():
+            results[stage] = future.result()
+            continue
+        error = future.result(raise_on_failure=False)
+        failures.append(str(error) if isinstance(error, StageFailed) else f"stage '{stage}': {error!r}")
+        below = graph.downstream_of(stage)
+        not_run += [s for s in waiting if s in below]
+        waiting = [s for s in waiting if s not in below]
     seconds = round(time.perf_counter() - start, 2)
     if failures:
-        shown = ", ".join(skipped[:8]) + (f" and {len(skipped) - 8} more" if len(skipped) > 8 else "")
-        note = f"\nnot run because an upstream stage failed: {shown}" if skipped else ""
+        not_run = sorted(not_run, key=position.__getitem__)
+        shown = ", ".join(not_run[:8]) + (f" and {len(not_run) - 8} more" if len(not_run) > 8 else "")
+        note = f"\nnot run because an upstream stage failed: {shown}" if not_run else ""
         raise StudyFailed("\n".join(failures) + note)
     logger.info("study: %d stages (%d ran) in %.1f s", len(results),
                 sum(r["ran"] for r in results.values()), seconds)

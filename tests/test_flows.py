@@ -56,7 +56,9 @@ def test_the_stage_graph_comes_from_dvc_with_matrix_members_expanded(tmp_path):
     assert graph.order == ("prepare", *members, "collect")
     assert graph.upstream["member@b-1"] == ("prepare",) and graph.upstream["collect"] == members
     assert graph.independent_groups() == {"member": members}
-    assert graph.steps() == [("prepare",), members, ("collect",)]  # only the members run at once
+    assert graph.depth() == {"prepare": 2, **dict.fromkeys(members, 1), "collect": 0}
+    assert graph.downstream_of("prepare") == {*members, "collect"}
+    assert graph.downstream_of("member@a-1") == {"collect"} and graph.downstream_of("collect") == set()
 
 
 def test_the_shipped_dvc_yaml_gives_every_stage_after_its_inputs():
@@ -70,9 +72,11 @@ def test_the_shipped_dvc_yaml_gives_every_stage_after_its_inputs():
         params = yaml.safe_load((REPO / "params.yaml").read_text())
         split = params["split"]
         expected = len(split["sources"]) * len(split["budgets"]) * split["draws"]
-        assert len(graph.independent_groups()["sweep"]) == expected
-        assert graph.independent_groups()["sweep"] in graph.steps()  # the members fan out together
-    assert all(len(step) == 1 for step in graph.steps() if "@" not in step[0])  # the rest one by one
+        sweep = graph.independent_groups()["sweep"]
+        assert len(sweep) == expected
+        # The SFT -> FVS -> eval chain has more stages behind it than a member, so it starts first.
+        depth = graph.depth()
+        assert min(depth[s] for s in ("sft", "fvs", "eval")) > max(depth[m] for m in sweep)
 
 
 @pytest.mark.parametrize("runner", ["threads", "dask"])
@@ -96,6 +100,33 @@ def test_independent_stages_run_at_once_and_the_rest_in_dag_order(tmp_path, pref
     again = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(root), record=False)
     assert not any(r["ran"] for r in again["stages"].values())
     assert "up to date" in dvc("status", cwd=root).stdout or dvc("status", cwd=root).stdout.strip() == ""
+
+
+CHAIN_STAGES = {  # prepare -> (two members, and a chain of three) -> collect
+    "prepare": MATRIX_STAGES["prepare"],
+    "member": {"matrix": {"draw": [0, 1]}, "cmd": sleeper("m-${item.draw}", 4.0),
+               "deps": ["out/prep"], "outs": ["out/m-${item.draw}.json"]},
+    **{f"chain{k}": {"cmd": sleeper(f"chain-{k}", 0.5), "outs": [f"out/chain-{k}.json"],
+                     "deps": ["out/prep" if k == 1 else f"out/chain-{k - 1}.json"]} for k in (1, 2, 3)},
+    "collect": {"cmd": f"{PY} -c \"open('out/all', 'w')\"",
+                "deps": ["out/m-0.json", "out/m-1.json", "out/chain-3.json"], "outs": ["out/all"]},
+}
+
+
+def test_a_stage_starts_when_its_inputs_are_done_longest_path_first(tmp_path, prefect_harness):
+    """Two workers: the chain (3 stages behind its first) starts before the members (1 behind them); when
+    a worker frees up the next chain stage goes before the waiting member, without waiting for the
+    running one."""
+    root = tiny_repo(tmp_path, CHAIN_STAGES, {"max_workers": 2})
+    cfg = load_params(root / "params.yaml").orchestration
+    out = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(root), record=False)
+    assert all(r["ran"] for r in out["stages"].values())
+    span = {p.stem: json.loads(p.read_text()) for p in (root / "out").glob("*.json")}
+    first, second = sorted(("m-0", "m-1"), key=lambda m: span[m][0])
+    assert span["chain-1"][0] < span[first][0]  # longest path first
+    assert span["chain-2"][0] < span[second][0]  # the deeper ready stage takes the free worker
+    assert span["chain-2"][0] < span[first][1]  # no step waits for the member still running
+    assert (root / "out/all").stat().st_mtime >= max(end for _, end in span.values())
 
 
 FAILING_STAGES = {
