@@ -37,8 +37,10 @@ study: $(STAMP)
 results: $(STAMP)  # docs/results.md from data/report/ (refused when the report is out of date)
 	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.results
 
+TEST_WORKERS ?= 2  # pytest-xdist workers; the groups and the order are in tests/conftest.py
+
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -302,6 +302,7 @@ profiles:                # every profile lists every section ({} = no override):
         val_samples: 4
     eval:
       windows_per_scenario: 3
+      seeds: [0, 1, 2]   # enough for a std; every eval run of the suite is 40 % cheaper than with 5
     score: {}
     report: {}
     orchestration: {}

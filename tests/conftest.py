@@ -8,10 +8,19 @@
   its own behaviour on it; a test that changes anything works on `smoke_study.copy(...)`.
 * `smoke_workspace`: one such copy for the stage tests, which run stages in-process in it (or in
   copies of it) and read the study's MLflow runs from its store (experiment SMOKE_EXPERIMENT).
+
+`make test` runs the suite on pytest-xdist workers (`-n 2 --dist loadgroup`): the study is built once
+for all of them (the first worker to need it builds it under a file lock, the others wait and reuse
+it). `pytest_collection_modifyitems` orders the work so that the build starts first, on its own worker,
+with the retraining test (which reruns the study) right after it in the group `study-chain`, while the
+other worker runs the tests that need no study; every other test is grouped by module, so a module's
+own fixtures are made once.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 import sqlite3
 import time
@@ -19,7 +28,31 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 from pipeline_helpers import repo_copy
+
+STUDY_CHAIN = "study-chain"  # the xdist group of the study's build and the retraining rerun
+STUDY_FIXTURES = ("smoke_study", "smoke_workspace")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The study chain first, then the tests that need no study, then the other study tests; every test
+    outside the chain grouped with its module's tests of the same kind (see the module docstring)."""
+    def kind(item) -> int:
+        if any(STUDY_CHAIN in (*m.args, m.kwargs.get("name")) for m in item.iter_markers("xdist_group")):
+            return 0
+        return 2 if any(f in item.fixturenames for f in STUDY_FIXTURES) else 1
+
+    items.sort(key=kind)  # stable: the collection order within each kind
+    for item in items:
+        if kind(item) != 0:
+            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}:{kind(item)}"))
+
+
+def shared_tmp(tmp_path_factory) -> Path:
+    """The session's temporary directory that every xdist worker sees (each worker's own is below it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
 @pytest.fixture(scope="session")
@@ -85,9 +118,26 @@ def _move_mlflow_paths(db: Path, old: str, new: str) -> None:
 
 @pytest.fixture(scope="session")
 def smoke_study(tmp_path_factory, prefect_harness) -> SmokeStudy:
+    shared = shared_tmp(tmp_path_factory) / "smoke-study"
+    record = shared / "study.json"  # what the build left: {"seconds", "result"} or {"error"}
+    with FileLock(f"{shared}.lock"):
+        if not record.is_file():
+            shared.mkdir()
+            try:
+                record.write_text(json.dumps(_build_smoke_study(shared / "repo")))
+            except BaseException as e:
+                record.write_text(json.dumps({"error": f"{type(e).__name__}: {e}"}))
+                raise
+    built = json.loads(record.read_text())
+    if "error" in built:
+        pytest.fail(f"the smoke study failed to build in another worker: {built['error']}")
+    return SmokeStudy(shared / "repo", built["seconds"], built["result"])
+
+
+def _build_smoke_study(root: Path) -> dict:
     from pipeline.flows import study, study_params, task_runner
 
-    root = repo_copy(tmp_path_factory.mktemp("smoke-study") / "repo")
+    repo_copy(root)
     with pytest.MonkeyPatch.context() as mp:
         # The stages log to the study's own sqlite store, <root>/mlflow.db.
         mp.delenv("MLFLOW_TRACKING_URI", raising=False)
@@ -99,7 +149,7 @@ def smoke_study(tmp_path_factory, prefect_harness) -> SmokeStudy:
         result = study.with_options(task_runner=runner)(root=str(root))
         seconds = time.perf_counter() - start
     print(f"smoke study: study flow (Dask, 2 workers) {seconds:.1f} s")
-    return SmokeStudy(root, seconds, result)
+    return {"seconds": seconds, "result": result}
 
 
 @pytest.fixture(scope="session")

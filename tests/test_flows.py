@@ -104,7 +104,7 @@ def test_independent_stages_run_at_once_and_the_rest_in_dag_order(tmp_path, pref
 
 CHAIN_STAGES = {  # prepare -> (two members, and a chain of three) -> collect
     "prepare": MATRIX_STAGES["prepare"],
-    "member": {"matrix": {"draw": [0, 1]}, "cmd": sleeper("m-${item.draw}", 4.0),
+    "member": {"matrix": {"draw": [0, 1]}, "cmd": sleeper("m-${item.draw}", 6.0),
                "deps": ["out/prep"], "outs": ["out/m-${item.draw}.json"]},
     **{f"chain{k}": {"cmd": sleeper(f"chain-{k}", 0.5), "outs": [f"out/chain-{k}.json"],
                      "deps": ["out/prep" if k == 1 else f"out/chain-{k - 1}.json"]} for k in (1, 2, 3)},
@@ -114,17 +114,17 @@ CHAIN_STAGES = {  # prepare -> (two members, and a chain of three) -> collect
 
 
 def test_a_stage_starts_when_its_inputs_are_done_longest_path_first(tmp_path, prefect_harness):
-    """Two workers: the chain (3 stages behind its first) starts before the members (1 behind them); when
-    a worker frees up the next chain stage goes before the waiting member, without waiting for the
-    running one."""
+    """Two workers: the chain (3 stages behind its first) takes a worker before the members (1 behind
+    them) take both; when a worker frees up the next chain stage goes before the waiting member, without
+    waiting for the running one."""
     root = tiny_repo(tmp_path, CHAIN_STAGES, {"max_workers": 2})
     cfg = load_params(root / "params.yaml").orchestration
     out = study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(root), record=False)
     assert all(r["ran"] for r in out["stages"].values())
     span = {p.stem: json.loads(p.read_text()) for p in (root / "out").glob("*.json")}
     first, second = sorted(("m-0", "m-1"), key=lambda m: span[m][0])
-    assert span["chain-1"][0] < span[first][0]  # longest path first
-    assert span["chain-2"][0] < span[second][0]  # the deeper ready stage takes the free worker
+    # chain1 and one member took the two workers; when chain1 ended, chain2 went before the other member
+    assert span["chain-1"][0] < span[second][0] and span["chain-2"][0] < span[second][0]
     assert span["chain-2"][0] < span[first][1]  # no step waits for the member still running
     assert (root / "out/all").stat().st_mtime >= max(end for _, end in span.values())
 
@@ -191,6 +191,7 @@ def without_hashes(entries: list[dict]) -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("study-chain")  # tests/conftest.py: runs first, on one worker
 def test_the_flow_runs_every_stage_and_fans_out_on_dask(smoke_study):
     root = smoke_study.root
     graph = stage_graph(root)

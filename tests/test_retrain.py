@@ -144,6 +144,7 @@ def test_the_retraining_deployment_is_served_on_its_cron_schedule_by_a_prefect_s
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("study-chain")  # tests/conftest.py: runs first, on one worker
 def test_retraining_on_new_logs_reruns_the_study_and_the_champion_moves_only_if_better(smoke_study, tmp_path):
     from mlflow.tracking import MlflowClient
 
