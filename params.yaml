@@ -2,6 +2,9 @@
 # profile (the full study on a 2-core laptop). `profiles:` holds partial overrides; `profile:` picks
 # the active one (or run `dvc exp run -S profile=smoke`). Validated on load by truckvla.config.
 profile: default
+shards:                  # synth and embed run one DVC matrix member per shard (0..n-1; docs/cluster.md);
+  - 0                    # a scenario's shard is crc32(scenario_id) mod n. Base only: dvc.yaml builds
+  - 1                    # the matrices from it, so no profile may change it
 
 compute:                 # where torch runs: embed, base, sft, fvs, sweep and eval read this section
   device: auto           # auto | cpu | cuda | cuda:N; auto = the GPU when torch sees one, else the CPU

@@ -121,6 +121,23 @@ def test_a_profile_cannot_move_the_accepted_logs_dir_that_dvc_tracks():
     assert "profiles.smoke.orchestration.retrain.accepted_dir: dvc.yaml reads" in message
 
 
+@pytest.mark.parametrize("profile", ["smoke", "paper"])  # the active one and another
+def test_no_profile_may_change_the_shards_that_dvc_builds_the_matrices_from(profile):
+    data = raw()
+    data["profiles"][profile]["shards"] = [0, 1, 2]
+    message = _error(data, profile="smoke")
+    assert f"profiles.{profile}.shards: dvc.yaml builds the synth and embed matrices from the base" in message
+
+
+@pytest.mark.parametrize("shards", [[], [1, 2], [0, 2], [0, 0]])
+def test_the_shards_must_be_0_to_n_minus_1(shards):
+    data = raw()
+    data["shards"] = shards
+    assert "shards: must list 0, 1, ..., n-1" in _error(data)
+    data["shards"] = [0, 1, 2]
+    assert params_from_dict(data).shards == (0, 1, 2)
+
+
 @pytest.mark.parametrize("profile", ["smoke", "default", "paper"])
 def test_every_profile_must_list_every_section_that_dvc_tracks(profile):
     """dvc.yaml tracks profiles.${profile}.<section>; DVC refuses a params key that does not exist."""

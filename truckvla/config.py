@@ -565,6 +565,7 @@ class ComputeConfig:
 @dataclass(frozen=True)
 class Params:
     profile: Literal["smoke", "default", "paper"]  # the active profile
+    shards: tuple[int, ...]  # synth's and embed's matrix members, 0..n-1 (base only: BASE_ONLY)
     compute: ComputeConfig
     synth: SynthConfig
     ingest: IngestConfig
@@ -578,6 +579,16 @@ class Params:
     score: ScoreConfig
     report: ReportConfig
     orchestration: OrchestrationConfig
+
+    def __post_init__(self):
+        if list(self.shards) != list(range(len(self.shards))) or not self.shards:
+            raise ValueError(f"shards: must list 0, 1, ..., n-1 for n shards (e.g. [0, 1, 2]), got "
+                             f"{list(self.shards)}")
+
+
+# Top-level keys that are not sections: dvc.yaml builds the synth and embed matrices from the base
+# value, so no profile lists or overrides them.
+BASE_ONLY = ("shards",)
 
 
 def load_params(path: str | Path = "params.yaml", profile: str | None = None) -> Params:
@@ -626,7 +637,12 @@ def _check_profiles_list_every_section(profiles: Mapping[str, Any], base: Mappin
     for name, over in profiles.items():
         if not isinstance(over, dict):
             raise ParamsError(f"{source}: profiles.{name}: expected a mapping of section -> overrides")
-        missing = [section for section in base if section not in over]
+        for key in BASE_ONLY:
+            if key in over:
+                raise ParamsError(f"{source}: profiles.{name}.{key}: dvc.yaml builds the synth and embed "
+                                  f"matrices from the base `{key}`, so a profile cannot change it; set it "
+                                  "at the top level of params.yaml")
+        missing = [section for section in base if section not in over and section not in BASE_ONLY]
         if missing:
             raise ParamsError(
                 f"{source}: profiles.{name}.{missing[0]}: missing; every profile lists every section "
