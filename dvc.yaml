@@ -8,8 +8,10 @@
 # with its `profiles.${profile}.<section>` override (a test edits one profile key and checks with
 # `dvc status` that only the stages reading it are stale).
 stages:
-  synth:
-    cmd: python -m stages.synth
+  synth:                   # one member per shard of scenarios (params `shards`; docs/cluster.md)
+    matrix:
+      shard: ${shards}
+    cmd: python -m stages.synth ${item.shard}
     deps:
       - stages/__init__.py
       - stages/common.py
@@ -18,13 +20,39 @@ stages:
       - truckvla/config.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/sharding.py
       - truckvla/world
     params:
       - profile
+      - shards                  # base only: a profile cannot change it (truckvla.config)
       - synth
       - profiles.${profile}.synth
     outs:
-      - data/raw/synth
+      - data/raw/synth/car/shard-${item.shard}
+      - data/raw/synth/targeted/shard-${item.shard}
+      - data/raw/synth/general/shard-${item.shard}
+      - data/raw/synth/test/shard-${item.shard}
+      - data/raw/synth/shards/shard-${item.shard}   # samples.json + report.json for synth_report
+
+  synth_report:            # world validation and the synth report over every shard's drives
+    cmd: python -m stages.synth_report
+    deps:
+      - stages/__init__.py
+      - stages/common.py
+      - stages/synth_report.py
+      - truckvla/__init__.py
+      - truckvla/config.py
+      - truckvla/logs/__init__.py
+      - truckvla/logs/topics.py
+      - truckvla/world
+      - data/raw/synth/shards
+    params:
+      - profile
+      - shards
+    outs:
+      - data/raw/synth/world_validation.json
+      - data/raw/synth/world_validation.png
+      - data/raw/synth/synth_report.json
 
   ingest:
     cmd: python -m stages.ingest
@@ -65,8 +93,10 @@ stages:
     outs:
       - data/splits
 
-  embed:                   # incremental: data/cache persists, only new or changed windows are encoded
-    cmd: python -m stages.embed
+  embed:                   # one member per shard (params `shards`), each incremental: its cache persists
+    matrix:
+      shard: ${shards}
+    cmd: python -m stages.embed ${item.shard}
     deps:
       - stages/__init__.py
       - stages/common.py
@@ -80,15 +110,17 @@ stages:
       - truckvla/device.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/sharding.py
       - data/windows
     params:
       - profile
+      - shards
       - compute                 # the torch device (truckvla/device.py)
       - profiles.${profile}.compute
       - embed
       - profiles.${profile}.embed
     outs:
-      - data/cache:
+      - data/cache/shard-${item.shard}:   # the readers (deps: data/cache) read every shard's
           persist: true
 
   base:

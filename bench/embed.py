@@ -38,7 +38,7 @@ from stages.ingest import IMAGE_SCHEMA, ingest_file
 from stages.windows import WindowSource
 from truckvla.backbones import build_backbone
 from truckvla.backbones.efficientnet_lite import MEAN, STD, load_lite0
-from truckvla.cache import ContextCache, active_cache_dir
+from truckvla.cache import ContextCache, active_cache, active_cache_dirs
 from truckvla.config import load_params
 from truckvla.device import describe, torch_device
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
@@ -187,14 +187,15 @@ def stage(cfg, windows: Path, tmp: Path, n_windows: int, device: torch.device) -
           f"calls, {again['seconds']:.1f} s")
     if device.type == "cuda":
         r = embed(cfg, windows, tmp / "cache-gpu", device=device)
-        cpu = ContextCache(active_cache_dir(tmp / "cache-2"))
-        gpu = ContextCache(active_cache_dir(tmp / "cache-gpu"))
+        cpu = active_cache(tmp / "cache-2")
+        gpu = active_cache(tmp / "cache-gpu")
         ids = sorted(cpu.window_ids)
         diff = float((cpu.get(ids).float() - gpu.get(ids).float()).abs().max())
         print(f"  {describe(device)}, 1 process: {r['images_per_s']:7.1f} images/s  "
               f"{r['windows_per_s']:6.2f} windows/s (stage wall {r['seconds']:.1f} s); "
               f"largest token difference from the CPU cache {diff:.2e} (fp16 tokens)")
-    return active_cache_dir(tmp / "cache-2")
+    (directory,) = active_cache_dirs(tmp / "cache-2")  # one shard
+    return directory
 
 
 def cache_report(directory: Path, ids: list[str]) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from truckvla.config import load_params
+from truckvla.logs.files import log_files
 from truckvla.logs.windows import interpolate_poses, make_windows
 from truckvla.scoring.planning_score import score_rollout, window_scene
 from truckvla.scoring.tracker import initial_state, local_to_world, track
@@ -45,7 +46,7 @@ def matmul_gflops() -> float:
 
 def test_logs(n: int) -> list[Path]:
     """The study's test logs when they exist, else n freshly simulated ones (the test corpus' kind)."""
-    found = sorted(Path("data/raw/synth/test").glob("*.mcap"))[:n]
+    found = log_files("data/raw/synth/test")[:n]
     if found:
         return found
     root = Path(tempfile.mkdtemp())

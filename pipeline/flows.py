@@ -4,9 +4,10 @@
 
 Each task runs `dvc --wait-for-lock repro --single-item <stage>` (pipeline/dvc.py), so DVC decides
 what is stale and the flow leaves the same `dvc.lock` as `dvc repro`. The stages and their order come
-from DVC itself. The members of a matrix stage (the sweep) fan out at once on the task runner (threads,
-or a Dask cluster through prefect-dask; `orchestration` in params.yaml); every other stage runs alone,
-in DAG order, as in `dvc repro` — stages like embed and eval use every core and must not share them.
+from DVC itself. The members of a matrix stage (the synth and embed shards, the sweep) fan out at once
+on the task runner (threads, or a Dask cluster through prefect-dask; `orchestration` in params.yaml;
+docs/cluster.md); every other stage runs alone, in DAG order, as in `dvc repro` — stages like eval use
+every core and must not share them.
 Failed tasks are retried with exponential backoff; a failure names the stage and quotes the end of its
 log (`orchestration.log_dir`).
 At the end the study is recorded in MLflow (a `study-flow` run with the eval metrics, dvc.lock and

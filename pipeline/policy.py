@@ -3,7 +3,7 @@ policy directory of truckvla/policy.py, packed from the study's files:
 
   the expert         data/models/<model>/ (a steered model: its frozen expert, the catalog's `init`)
   the steering       data/models/<model>/ of an FVS or final-action residual model
-  the backbone       data/cache/active.json's id, the `embed` params that rebuild it, and the pip
+  the backbone       data/cache/shard-*/active.json's id, the `embed` params that rebuild it, and the pip
                      packages that ship its weights (checked: the rebuilt backbone has that id)
   the settings       the model's own inference settings (its config.json), as eval samples it
 

@@ -24,6 +24,14 @@ def workers(requested: int) -> int:
     return requested if requested > 0 else (os.cpu_count() or 1)
 
 
+def shard_arg(argv: list[str], n_shards: int) -> int:
+    """The member's shard from its command line (dvc.yaml: `python -m stages.<stage> ${item.shard}`)."""
+    if len(argv) != 1 or not argv[0].isdigit() or int(argv[0]) >= n_shards:
+        raise StageError(f"usage: python -m stages.<synth|embed> <shard>, a shard of params.yaml's shards "
+                         f"0..{n_shards - 1} (got {' '.join(argv) or 'nothing'})")
+    return int(argv[0])
+
+
 def write_json(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")

@@ -1,16 +1,23 @@
-"""DVC stage `embed`: every window's frozen-backbone context, computed once -> data/cache/.
+"""DVC stage `embed@<k>`: the frozen-backbone context of every window of shard k, computed once ->
+data/cache/shard-<k>/.
 
-Reads data/windows/windows.parquet and data/windows/images/<corpus>.parquet and writes
-  data/cache/<backbone-id>/   fp16 safetensors shards + index.parquet + backbone.json (truckvla.cache)
-  data/cache/<backbone-id>/embed_report.json   windows embedded, reused, skipped with the reason
-  data/cache/active.json      the backbone this run wrote (truckvla.cache.active_cache_dir)
-Incremental: a window whose inputs (history + image bytes) are already cached under this backbone id
-is not recomputed; a changed backbone config is a new id, hence a new directory. A window with an image
-missing from the image store or not decodable is skipped with its reason (never zero-filled); the
-stage fails only when no current window has a context.
+`python -m stages.embed <k>` reads data/windows/windows.parquet and data/windows/images/<corpus>.parquet,
+takes the windows whose scenario's shard is k (truckvla.sharding.shard_of over the top-level `shards`;
+the synth shards use the same function) and writes
+  data/cache/shard-<k>/<backbone-id>/   fp16 safetensors shards + index.parquet + backbone.json
+  data/cache/shard-<k>/<backbone-id>/embed_report.json   windows embedded, reused, skipped with the reason
+  data/cache/shard-<k>/active.json      the backbone and shard count this run wrote
+Readers see every shard's windows through truckvla.cache.active_cache. Incremental: a window whose
+inputs (history + image bytes) are already cached under this backbone id is not recomputed; a changed
+backbone config is a new id, hence a new directory. A window with an image missing from the image
+store or not decodable is skipped with its reason (never zero-filled); the member fails only when
+none of its current windows has a context. A window of another shard (the
+shard count changed) leaves this shard's index, and is encoded by its own shard.
 
 Work is spread over `embed.workers` processes of one torch thread each (measured faster on 2 cores than
-one process with 2 threads, see bench/embed.py), so the cache bits do not depend on the worker count.
+one process with 2 threads, see bench/embed.py). Every backbone forward is one window
+(truckvla/backbones/efficientnet_lite.py), so a window's bits depend neither on the worker count nor on
+which windows share its task or shard (tests/test_shards.py checks 1 against 3 shards).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import ctypes
 import dataclasses
 import hashlib
 import multiprocessing
+import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -29,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from stages.common import StageError, params, run, workers, write_json
+from stages.common import StageError, params, run, shard_arg, workers, write_json
 from stages.windows import WINDOWS, image_store, read_image_store, read_windows
 from truckvla.backbones import (
     N_IMAGES,
@@ -39,9 +47,10 @@ from truckvla.backbones import (
     decode_image,
     forward_calls,
 )
-from truckvla.cache import REPORT_FILE, CacheWriter, set_active
+from truckvla.cache import REPORT_FILE, CacheWriter, set_active, shard_root
 from truckvla.config import EmbedConfig
 from truckvla.device import describe, torch_device
+from truckvla.sharding import shard_of
 
 OUT = Path("data/cache")
 
@@ -110,8 +119,10 @@ def encode_task(task: list[tuple[str, list[bytes], np.ndarray]]):
 
 
 def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
-          backbone: FrozenBackbone | None = None, device: torch.device | str = "cpu") -> dict:
-    """Embed every window of ``windows_dir`` not yet cached under ``root``; returns the report.
+          backbone: FrozenBackbone | None = None, device: torch.device | str = "cpu",
+          shard: int = 0, shards: int = 1) -> dict:
+    """Embed every window of shard ``shard`` of ``shards`` of ``windows_dir`` not yet cached under
+    ``root``/shard-<shard>; returns the report.
 
     ``backbone``: an already built instance of what ``cfg`` describes (tests and benchmarks reuse one);
     worker processes always build their own from ``cfg``. On a CUDA ``device`` one process encodes
@@ -120,7 +131,9 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
     device = torch.device(device)
     global _backbone
     start = time.perf_counter()
-    table = read_windows(windows_dir)
+    every = read_windows(windows_dir)
+    mine = [shard_of(s, shards) == shard for s in every.column("scenario_id").to_pylist()]
+    table = every.filter(mine)
     try:
         built = build_backbone(cfg)  # cheap: the network loads on first use
     except ValueError as e:
@@ -132,11 +145,15 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
                          f"{built.backbone_id}")
     described = backbone.describe()
     if backbone.online:  # nothing to cache: training/eval run it through truckvla.cache.OnlineContext
-        set_active(root, described, build=dataclasses.asdict(cfg))
+        set_active(root, described, build=dataclasses.asdict(cfg), shard=shard, shards=shards)
         print(f"embed: {backbone.backbone_id} is an online backbone; no cache written")
         return {"backbone_id": backbone.backbone_id, "online": True}
-    directory = Path(root) / backbone.backbone_id
+    directory = shard_root(root, shard) / backbone.backbone_id
     writer = CacheWriter(directory, described, cfg.shard_windows)
+    others = {w for w, m in zip(every.column("window_id").to_pylist(), mine, strict=True) if not m}
+    moved = [w for w in writer.index if w in others]  # now another shard's (the shard count changed)
+    for w in moved:
+        writer.drop(w)
 
     ids = table.column("window_id").to_pylist()
     corpora = table.column("corpus").to_pylist()
@@ -240,6 +257,9 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
         "skipped": len(skipped),
         "cached": current,
         "index_windows": len(writer.index),
+        "shard": shard,
+        "shards": shards,
+        "moved_to_other_shards": len(moved),
         "backbone_calls": calls,
         "images_encoded": images,
         "workers": n_workers if tasks else 0,
@@ -253,11 +273,12 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
         "skips": skipped,
     }
     write_json(directory / REPORT_FILE, report)
-    if current == 0:
+    if current == 0 and ids:
         raise StageError(f"nothing could be embedded: {len(ids)} windows, {len(skipped)} skipped "
                          f"(reasons in {directory / REPORT_FILE})")
-    set_active(root, described)
-    print(f"embed: {len(ids)} windows -> {backbone.backbone_id}: {embedded} embedded, {reused} cached, "
+    set_active(root, described, shard=shard, shards=shards)
+    print(f"embed shard {shard} of {shards}: {len(ids)} windows -> {backbone.backbone_id}: "
+          f"{embedded} embedded, {reused} cached, "
           f"{len(skipped)} skipped, in {report['seconds']:.1f} s"
           + (f" ({report['images_per_s']} images/s)" if images else "")
           + (f"; reasons in {directory / REPORT_FILE}" if skipped else ""))
@@ -266,7 +287,8 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
 
 def main() -> None:
     p = params()
-    embed(p.embed, device=torch_device(p.compute.device))
+    shard = shard_arg(sys.argv[1:], len(p.shards))
+    embed(p.embed, device=torch_device(p.compute.device), shard=shard, shards=len(p.shards))
 
 
 if __name__ == "__main__":

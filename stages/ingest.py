@@ -1,13 +1,15 @@
 """DVC stage `ingest`: MCAP logs -> prediction windows.
 
-Reads every `*.mcap` under each corpus directory of `ingest.sources` through the configured topic
-map and writes
+Reads every `*.mcap` under each corpus directory of `ingest.sources` (at any depth: the synth shards
+write <corpus>/shard-<k>/) through the configured topic map and writes
   data/windows/windows.parquet          one row per window (truckvla.logs.windows.window_row)
   data/windows/images/<corpus>.parquet  image_id -> JPEG bytes of every referenced frame
   data/windows/ingest_report.json       files read, windows made, every rejection with its reason
 A bad file or window is rejected with a reason and the rest goes on; the stage fails only when
-nothing usable remains, or on the first rejection when `ingest.strict` is set. Files are read in
-sorted order per corpus; a scenario_id seen before keeps its first file and rejects the later ones.
+nothing usable remains, or on the first rejection when `ingest.strict` is set. Files are read sorted
+by file name (then path) per corpus, and a window records its log's file name (`source_file`), not its
+directory, so the table does not depend on the shard count. A scenario_id or file name seen before in
+the corpus keeps its first file and rejects the later ones.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from tqdm import tqdm
 
 from stages.common import StageError, params, run, workers, write_json
 from truckvla.config import IngestConfig
+from truckvla.logs.files import log_files
 from truckvla.logs.mcap_reader import LogError, read_log
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.topics import TopicMap
@@ -57,7 +60,10 @@ def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[st
         reason = (f"{path}: metadata:corpus: {scenarios.path} puts it in corpus {hint!r}, but it is read as "
                   f"corpus {corpus!r}: move the file to ingest.sources.{hint} or fix its row")
         return LogWindows([], {}, [Rejection(path, reason)]), warnings, size
-    return make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras)), warnings, size
+    found = make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras))
+    for row in found.rows:  # the name only: where the file sits (which shard) is not part of the data
+        row["source_file"] = Path(path).name
+    return found, warnings, size
 
 
 def scenario_table(cfg: IngestConfig) -> ScenarioTable | None:
@@ -79,8 +85,16 @@ def _load_table(path: str) -> ScenarioTable:
     return ScenarioTable.load(path)
 
 
-def duplicate(found: LogWindows, path: str, first_file: dict[str, str]) -> LogWindows:
-    """`found`, or its rejection when another file already holds its scenario_id."""
+def duplicate(found: LogWindows, path: str, corpus: str, first_file: dict[str, str],
+              first_name: dict[tuple[str, str], str]) -> LogWindows:
+    """`found`, or its rejection when another file already holds its scenario_id, or its file name in
+    the same corpus (score finds a window's log by that name)."""
+    name = (corpus, Path(path).name)
+    if name in first_name:
+        reason = (f"{path}: file name {name[1]!r} is already taken in corpus {corpus} by {first_name[name]} "
+                  "(the first file in sorted order wins); give each log its own file name")
+        return LogWindows([], {}, [Rejection(path, reason)])
+    first_name[name] = path
     if found.scenario_id is None:
         return found
     if found.scenario_id not in first_file:
@@ -101,11 +115,11 @@ def main() -> None:
         if not Path(directory).is_dir():
             missing.append(f"{corpus}: {directory}")
             continue
-        jobs += [(str(p), corpus, cfg) for p in sorted(Path(directory).glob("*.mcap"))]
+        jobs += [(str(p), corpus, cfg) for p in log_files(directory)]
     # Logs accepted by the retraining flow (pipeline/retrain.py) join their training corpus, never test.
     accepted = Path(study.orchestration.retrain.accepted_dir)
     for corpus in RETRAIN_CORPORA:
-        jobs += [(str(p), corpus, cfg) for p in sorted((accepted / corpus).glob("*.mcap"))]
+        jobs += [(str(p), corpus, cfg) for p in log_files(accepted / corpus)]
     if missing:
         raise StageError(f"ingest.sources directories not found ({'; '.join(missing)}): run the synth stage "
                          "(dvc repro synth) or point ingest.sources at your MCAP logs")
@@ -114,6 +128,7 @@ def main() -> None:
     writers: dict[str, pq.ParquetWriter] = {}
     rows, rejections, warnings = [], [], []
     first_file: dict[str, str] = {}  # scenario_id -> the file that holds it
+    first_name: dict[tuple[str, str], str] = {}  # (corpus, file name) -> the file that has it
     image_formats: dict[str, int] = {}  # "jpeg" / "png" -> accepted files
     per_corpus = {c: {"files": 0, "windows": 0} for c in cfg.sources}
     n_bytes, start = 0, time.perf_counter()
@@ -121,7 +136,7 @@ def main() -> None:
         results = tqdm(pool.imap(ingest_file, jobs, chunksize=1), total=len(jobs), desc="ingest", unit="log")
         for (path, corpus, _), (found, file_warnings, size) in zip(jobs, results, strict=True):
             n_bytes += size
-            found = duplicate(found, path, first_file)
+            found = duplicate(found, path, corpus, first_file, first_name)
             if found.rows:
                 image_formats[found.image_format] = image_formats.get(found.image_format, 0) + 1
             if cfg.strict and found.rejections:

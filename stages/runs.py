@@ -4,7 +4,7 @@ split, the MLflow run, and the model directory.
 Inputs (each missing one names the stage that makes it):
   data/windows/windows.parquet   (ingest)  poses of every window -> v0, targets T(Y*, v0), metrics
   data/splits/manifest.json      (split)   scenario-disjoint train/val per corpus
-  data/cache/<backbone-id>/      (embed)   the frozen backbone's context tokens per window
+  data/cache/shard-<k>/          (embed)   the frozen backbone's context tokens per window, per shard
 A model directory data/models/<name>/ holds model.safetensors + config.json (truckvla.expert) and
 metrics.json (validation before/after, loss curve, timings, the MLflow run id). Resumable
 checkpoints live in data/models/.work/<name>/ while a run trains and are removed when it finishes,
@@ -27,7 +27,7 @@ from stages.common import StageError, write_json
 from stages.scores import selected_metrics
 from stages.tracking import Tracker, data_hashes, git_commit
 from stages.windows import WindowSource
-from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, active_cache_dir, read_active
+from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, read_active, shard_root
 from truckvla.config import EmbedConfig, ExpertConfig, Params, TrainConfig
 from truckvla.datasets import WindowSet, WindowTable, read_window_table
 from truckvla.device import describe, torch_device
@@ -46,32 +46,36 @@ METRICS_FILE = "metrics.json"
 class Inputs:
     manifest: dict
     table: WindowTable  # the window table (targets are computed per selected split)
-    cache: ContextSource
-    cache_dir: Path
+    cache: ContextSource  # its backbone_id names the backbone
     data_tags: dict[str, str]  # data.hash and per-input md5s (MLflow tags, resume fingerprint)
 
 
-def open_cache(root: Path = CACHE_ROOT) -> tuple[ContextSource, Path]:
-    """The active backbone's contexts and its directory under `root`: the embed cache, or, when the
-    active backbone is online (data/cache/active.json "online": true), the backbone itself run per batch
-    through truckvla.cache.OnlineContext on data/windows. StageError naming `dvc repro embed` when
-    there is neither."""
+def open_cache(root: Path = CACHE_ROOT) -> tuple[ContextSource, dict[str, list[Path]]]:
+    """The active backbone's contexts over every embed shard under `root`, and the files that pin them:
+    the embed cache, or, when the active backbone is online (active.json "online": true), the backbone
+    itself run per batch through truckvla.cache.OnlineContext on data/windows. StageError naming
+    `dvc repro embed` when there is neither."""
     try:
         active = read_active(root)
-        if not active.get("online"):
-            directory = Path(active_cache_dir(str(root)))
-            return ContextCache(directory), directory
-    except FileNotFoundError as e:
+        if not active["online"]:
+            directories = active["directories"]
+            # The index names every window with the hash of its inputs, so it and backbone.json pin it.
+            pins = {"cache_index": [d / "index.parquet" for d in directories],
+                    "backbone": [directories[0] / "backbone.json"]}
+            return ContextCache(directories), pins
+    except (FileNotFoundError, ValueError) as e:
         raise StageError(f"context cache not found ({e}): run the embed stage first (dvc repro embed)"
                          ) from None
-    return online_contexts(root, active), root / active["backbone_id"]
+    # An online backbone is pinned by active.json (its id and build config) and the windows.
+    pins = {"backbone": [shard_root(root, k) / ACTIVE_FILE for k in range(active["shards"])]}
+    return online_contexts(root, active), pins
 
 
 def online_contexts(root: Path, active: dict) -> OnlineContext:
     """The online backbone active.json names, rebuilt from the embed config it records."""
     from truckvla.backbones import build_backbone
 
-    where = root / ACTIVE_FILE
+    where = shard_root(root, 0) / ACTIVE_FILE
     try:
         backbone = build_backbone(EmbedConfig(**active["build"]))
     except (KeyError, TypeError, ValueError) as e:
@@ -84,22 +88,17 @@ def online_contexts(root: Path, active: dict) -> OnlineContext:
     return OnlineContext(backbone, source.load, window_ids=source.rows)
 
 
-def load_inputs(cache: tuple[ContextSource, Path] | None = None) -> Inputs:
-    """Check and read the three inputs (the cache may be given, e.g. by tests)."""
+def load_inputs() -> Inputs:
+    """Check and read the three inputs."""
     if not WINDOWS.is_file():
         raise StageError(f"{WINDOWS} not found: run the ingest stage first (dvc repro ingest)")
     if not MANIFEST.is_file():
         raise StageError(f"{MANIFEST} not found: run the split stage first (dvc repro split)")
-    source, cache_dir = cache if cache is not None else open_cache()
+    source, pins = open_cache()
     manifest = json.loads(MANIFEST.read_text())
     table = read_window_table(WINDOWS)
-    # The cache index names every window with the hash of its inputs, so it and backbone.json pin the
-    # cache; an online backbone is pinned by active.json (its id and build config) and the windows.
-    pins = ({"cache_index": cache_dir / "index.parquet", "backbone": cache_dir / "backbone.json"}
-            if isinstance(source, ContextCache) or cache is not None
-            else {"backbone": cache_dir.parent / ACTIVE_FILE})
     tags = data_hashes({"windows": WINDOWS, "splits": MANIFEST, **pins})
-    return Inputs(manifest, table, source, cache_dir, tags)
+    return Inputs(manifest, table, source, tags)
 
 
 def split_windows(inputs: Inputs, corpus: str, side: str, scenario_ids: list[str] | None = None) -> WindowSet:
@@ -206,7 +205,7 @@ def train_model(
         "n_params": expert.n_params(),
         "context_tokens": inputs.cache.n_tokens,
         "context_dim": inputs.cache.dim,
-        "backbone": inputs.cache_dir.name,
+        "backbone": inputs.cache.backbone_id,
         "device": describe(device),
         "amp": params.compute.amp,
     }
@@ -229,7 +228,8 @@ def train_model(
             work_dir=work_dir,
             init=init,
             fingerprint_extra=inputs.data_tags,
-            meta={"model": name, "backbone": inputs.cache_dir.name, "inference": inference_settings(expert)},
+            meta={"model": name, "backbone": inputs.cache.backbone_id,
+                  "inference": inference_settings(expert)},
             log=run,
             progress=progress,
             desc=name,

@@ -34,6 +34,7 @@ from stages.catalog import BASE, CATALOG, FAR_MLP, FAR_TRANSFORMER, FVS_MLP, FVS
 from stages.common import StageError, params, run, write_json
 from stages.score_figure import draw_footprints
 from truckvla.logs.errors import LogError
+from truckvla.logs.files import log_files
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.scene import SceneMissing
 from truckvla.logs.topics import TopicMap
@@ -106,9 +107,17 @@ def main() -> None:
            .to_pylist()}
     topics = topic_map(p)
     table = ScenarioTable.load(p.ingest.scenario_table) if p.ingest.scenario_table else None
+    # ingest records the log's file name; the file is under ingest.sources.test (in a shard directory).
+    # reversed: the first file of a name in sorted order wins, as in ingest
+    files = {path.name: str(path) for path in reversed(log_files(p.ingest.sources[TEST_CORPUS]))}
     by_log: dict[str, list[dict]] = defaultdict(list)
     for r in windows:
-        by_log[r["source_file"]].append(r)
+        name = Path(r["source_file"]).name
+        if name not in files:
+            raise StageError(f"{WINDOWS}: test log {name} is not under ingest.sources.test "
+                             f"({p.ingest.sources[TEST_CORPUS]}): data/windows is older than the logs; "
+                             "re-run ingest (dvc repro ingest)")
+        by_log[files[name]].append(r)
 
     rows, unscorable, bad_plans, figure = [], [], [], []
     for path, log_windows in tqdm(sorted(by_log.items()), desc="score", unit="log"):

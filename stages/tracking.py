@@ -20,7 +20,7 @@ import os
 import re
 import subprocess
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +90,15 @@ def git_commit(root: str | Path | None = None) -> dict[str, str]:
     return {"git.commit": sha, "git.dirty": "true" if dirty else "false"}
 
 
+def _md5_paths(paths: str | Path | Sequence[str | Path]) -> str:
+    """_md5_path of one path; of several, the md5 of their md5s (one path's list: that path's md5)."""
+    if isinstance(paths, str | Path):
+        return _md5_path(Path(paths))
+    if len(paths) == 1:
+        return _md5_path(Path(paths[0]))
+    return hashlib.md5("".join(_md5_path(Path(p)) for p in paths).encode()).hexdigest()
+
+
 def _md5_path(path: Path) -> str:
     """md5 of a file, or of a directory's sorted (relative path, md5) listing (like DVC's .dir hash)."""
     if path.is_file():
@@ -104,9 +113,10 @@ def _md5_path(path: Path) -> str:
     return h.hexdigest()
 
 
-def data_hashes(inputs: Mapping[str, str | Path]) -> dict[str, str]:
-    """{"data.<name>_md5": md5 per input file/dir, "data.hash": md5 of them all} for run tags."""
-    tags = {f"data.{name}_md5": _md5_path(Path(p)) for name, p in sorted(inputs.items())}
+def data_hashes(inputs: Mapping[str, str | Path | Sequence[str | Path]]) -> dict[str, str]:
+    """{"data.<name>_md5": md5 per input file/dir (or list of them: each embed shard's), "data.hash": md5
+    of them all} for run tags."""
+    tags = {f"data.{name}_md5": _md5_paths(p) for name, p in sorted(inputs.items())}
     tags["data.hash"] = hashlib.md5(
         "".join(f"{k}={v};" for k, v in sorted(tags.items())).encode()
     ).hexdigest()

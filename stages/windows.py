@@ -13,7 +13,7 @@ from stages.common import StageError
 from truckvla.backbones import decode_image
 
 WINDOWS = Path("data/windows")
-COLUMNS = ["window_id", "corpus", "history", "image_ids"]
+COLUMNS = ["window_id", "scenario_id", "corpus", "history", "image_ids"]
 
 
 def image_store(windows_dir: Path, corpus: str) -> Path:

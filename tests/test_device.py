@@ -88,7 +88,7 @@ def test_every_stage_that_runs_a_model_reads_compute_device(smoke_workspace, tmp
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     before = sorted(p.relative_to(tmp_path) for p in (tmp_path / "data").rglob("*"))
-    for stage, argv in ((stages.embed, ()), (stages.base, ()), (stages.sft, ()), (stages.fvs, ()),
+    for stage, argv in ((stages.embed, ("0",)), (stages.base, ()), (stages.sft, ()), (stages.fvs, ()),
                         (stages.eval, ()), (stages.sweep, ("targeted", "2", "0"))):
         monkeypatch.setattr(sys, "argv", [stage.__name__, *argv])
         with pytest.raises(ParamsError, match=r"compute.device: 'cuda'.*set compute.device to cpu"):
@@ -100,7 +100,7 @@ def test_the_smoke_study_records_the_device_each_stage_ran_on(smoke_workspace):
     """`auto` on this machine: every stage that ran a model says which device it used."""
     import json
 
-    from truckvla.cache import active_cache_dir
+    from truckvla.cache import active_cache_dirs
     from truckvla.config import load_params
 
     root = smoke_workspace
@@ -109,7 +109,8 @@ def test_the_smoke_study_records_the_device_each_stage_ran_on(smoke_workspace):
     def read(path):
         return json.loads(path.read_text())
 
-    assert read(active_cache_dir(root / "data/cache") / "embed_report.json")["device"] == expected
+    shards = active_cache_dirs(root / "data/cache")
+    assert {read(d / "embed_report.json")["device"] for d in shards} == {expected} and len(shards) >= 2
     models = sorted((root / "data/models").glob("*/metrics.json"))
     assert len(models) >= 9 and {read(m)["device"] for m in models} == {expected}
     members = [read(m) for m in (root / "data/sweep").glob("*/metrics.json")]

@@ -130,23 +130,50 @@ def test_stage_code_deps_are_all_imported(stage):
                 f"dvc.yaml: stage {stage} lists {dep} but {s['module']} never imports it: remove it")
 
 
+# Keys no profile may override (truckvla.config refuses): tracked without a profile override.
+BASE_ONLY = ("shards", "orchestration.retrain.accepted_dir")
+
+
 @pytest.mark.parametrize("stage", sorted(dvc_stages()))
 def test_every_tracked_section_comes_with_the_profile_override_of_it(stage):
     params = dvc_stages()[stage]["params"]
     assert "profile" in params, f"dvc.yaml: stage {stage}: params must list `profile`"
-    profile = next(p for p in params if p.startswith("profiles.")).split(".")[1]
-    sections = {p.split(".")[0] for p in params if p != "profile" and not p.startswith("profiles.")}
+    sections = {p.split(".")[0] for p in params
+                if p != "profile" and p not in BASE_ONLY and not p.startswith("profiles.")}
     overrides = {p.split(".")[2] for p in params if p.startswith("profiles.")}
     assert all(len(p.split(".")) == 3 for p in params if p.startswith("profiles.")), (
         f"dvc.yaml: stage {stage}: track a profile's override as a whole section, "
         "profiles.<profile>.<section>")
-    # orchestration.retrain.accepted_dir is the one key a profile may not override (truckvla.config)
-    expected = sections - ({"orchestration"} if "orchestration.retrain.accepted_dir" in params else set())
-    assert overrides == expected, (
+    assert overrides == sections, (
         f"dvc.yaml: stage {stage}: tracks sections {sorted(sections)} but profile overrides "
-        f"{sorted(overrides)}: add profiles.${{profile}}.<section> for {sorted(expected - overrides)}"
-        f"{' and remove ' + str(sorted(overrides - expected)) if overrides - expected else ''}")
-    assert profile in ("smoke", "default", "paper")
+        f"{sorted(overrides)}: add profiles.${{profile}}.<section> for {sorted(sections - overrides)}"
+        f"{' and remove ' + str(sorted(overrides - sections)) if overrides - sections else ''}")
+    assert {p.split(".")[1] for p in params if p.startswith("profiles.")} <= {"smoke", "default", "paper"}
+
+
+def test_the_base_only_keys_are_the_ones_the_config_refuses_in_a_profile():
+    from truckvla.config import BASE_ONLY as TOP_LEVEL
+
+    assert {k for k in BASE_ONLY if "." not in k} == set(TOP_LEVEL)
+
+
+def test_the_synth_and_embed_shards_are_matrix_members_over_the_shards_param():
+    """One member per shard of params.yaml's base `shards`; every stage reading their outputs depends on
+    all members (through the parent directories data/raw/synth/<corpus> and data/cache)."""
+    import yaml
+
+    from pipeline.dvc import stage_graph
+
+    shards = yaml.safe_load((REPO / "params.yaml").read_text())["shards"]
+    graph = stage_graph(REPO)
+    groups = graph.independent_groups()
+    for name in ("synth", "embed"):
+        assert groups[name] == tuple(f"{name}@{k}" for k in shards)
+        assert groups[name] in graph.steps()  # the members fan out together
+    for stage in ("synth_report", "ingest", "score"):
+        assert set(groups["synth"]) <= set(graph.upstream[stage]), stage
+    for stage in ("base", "sft", "fvs", "eval", *groups["sweep"]):
+        assert set(groups["embed"]) <= set(graph.upstream[stage]), stage
 
 
 def test_the_layers_import_one_way_and_no_stage_imports_another():

@@ -28,7 +28,8 @@ def smoke_repo(smoke_study):
     return smoke_study.root
 
 
-STAGES = ("synth", "ingest", "split", "embed", "base", "sft", "fvs", "eval", "score", "report")
+SHARDS = ("synth@0", "synth@1", "synth_report", "embed@0", "embed@1")  # params.yaml's 2 shards
+STAGES = (*SHARDS, "ingest", "split", "base", "sft", "fvs", "eval", "score", "report")
 SWEEP = [f"sweep@{s}-{b}-{d}" for s in ("targeted", "general") for b in (2, 10, 100, 200) for d in range(3)]
 
 
@@ -74,11 +75,11 @@ def test_a_second_repro_skips_every_stage(smoke_repo):
 ALL_TRAINED = {"base", "sft", "fvs", "eval", *SWEEP}
 # (a key of the active profile's override, a new value, exactly the stages that read it and so go stale)
 PROFILE_EDITS = [
-    ("profiles.smoke.synth.duration_s", 11.0, {"synth"}),
-    ("profiles.smoke.compute.amp", True, {"embed", *ALL_TRAINED}),  # every stage that runs a model
+    ("profiles.smoke.synth.duration_s", 11.0, {"synth@0", "synth@1"}),
+    ("profiles.smoke.compute.amp", True, {"embed@0", "embed@1", *ALL_TRAINED}),  # every stage running a model
     ("profiles.smoke.ingest.strict", True, {"ingest", "score"}),  # score reads ingest.topics
     ("profiles.smoke.split.val_fraction", 0.3, {"split", *SWEEP}),
-    ("profiles.smoke.embed.batch_windows", 8, {"embed"}),
+    ("profiles.smoke.embed.batch_windows", 8, {"embed@0", "embed@1"}),
     ("profiles.smoke.expert.n_heads", 2, ALL_TRAINED),
     ("profiles.smoke.base.train.lr", 2.0e-3, {"base"}),
     ("profiles.smoke.sft.train.lr", 1.0e-4, {"sft", *SWEEP}),

@@ -28,7 +28,14 @@ from truckvla.backbones import (
     forward_calls,
     history_tokens,
 )
-from truckvla.cache import ContextCache, OnlineContext, active_cache_dir, read_index
+from truckvla.cache import (
+    ContextCache,
+    OnlineContext,
+    active_cache,
+    active_cache_dirs,
+    read_active,
+    read_index,
+)
 from truckvla.config import EmbedConfig, load_params
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.mcap_writer import write_drive_mcap
@@ -96,7 +103,8 @@ def pooled(tmp_path_factory, ingested):
 
 
 def report_of(root: Path) -> dict:
-    return json.loads((active_cache_dir(root) / "embed_report.json").read_text())
+    (directory,) = active_cache_dirs(root)
+    return json.loads((directory / "embed_report.json").read_text())
 
 
 def test_after_embed_a_training_pass_and_a_second_embed_make_zero_backbone_calls(pooled, ingested, backbone):
@@ -105,7 +113,7 @@ def test_after_embed_a_training_pass_and_a_second_embed_make_zero_backbone_calls
     assert first["backbone_calls"] == 3  # 2 windows per task, one encode call per task
 
     calls = forward_calls()
-    cache = ContextCache(active_cache_dir(root))
+    cache = active_cache(root)
     ids = [r["window_id"] for r in ingested[0]]
     assert sorted(cache.window_ids) == sorted(ids) and all(w in cache for w in ids)
     rng = np.random.default_rng(0)
@@ -125,8 +133,8 @@ def test_after_embed_a_training_pass_and_a_second_embed_make_zero_backbone_calls
 def test_the_cache_holds_exactly_the_one_thread_backbone_output_in_fp16(pooled, backbone):
     """Worker processes and the in-process path give the same bits: both encode on one thread."""
     windows, root, _ = pooled
-    directory = active_cache_dir(root)
-    assert directory.name == backbone.backbone_id
+    (directory,) = active_cache_dirs(root)
+    assert directory == root / "shard-0" / backbone.backbone_id
     cache = ContextCache(directory)
     ids = sorted(cache.window_ids, reverse=True)  # any order: get() returns the order asked for
     images, history = WindowSource(windows).load(ids)
@@ -156,14 +164,14 @@ def test_new_windows_are_added_and_changed_inputs_recomputed(tmp_path, ingested,
     root = tmp_path / "cache"
     write_windows(directory, rows[:4], images)
     assert embed(CFG, directory, root, backbone=backbone)["embedded"] == 4
-    before = ContextCache(active_cache_dir(root)).get([rows[0]["window_id"]])
+    before = active_cache(root).get([rows[0]["window_id"]])
 
     changed = [dict(r) for r in rows]
     changed[1]["history"] = (np.asarray(changed[1]["history"]) * 0.5).tolist()  # same id, new inputs
     write_windows(directory, changed, images)
     report = embed(CFG, directory, root, backbone=backbone)
     assert report["embedded"] == 3 and report["reused"] == 3 and report["backbone_calls"] == 2
-    cache = ContextCache(active_cache_dir(root))
+    cache = active_cache(root)
     assert len(cache) == 6 and torch.equal(cache.get([rows[0]["window_id"]]), before)
     assert report["index_windows"] == 6 and report["cached"] == 6
 
@@ -173,10 +181,11 @@ def test_a_changed_backbone_config_gets_a_new_id_and_becomes_active(tmp_path, wi
     first = embed(CFG, windows, root, backbone=backbone)
     other = embed(dataclasses.replace(CFG, seed=1), windows, root)
     assert other["backbone_id"] != first["backbone_id"] and other["embedded"] == 6
-    assert active_cache_dir(root).name == other["backbone_id"]
-    assert {p.name for p in root.iterdir() if p.is_dir()} == {first["backbone_id"], other["backbone_id"]}
-    a = ContextCache(root / first["backbone_id"])
-    b = ContextCache(root / other["backbone_id"])
+    assert active_cache(root).backbone_id == other["backbone_id"]
+    shard = root / "shard-0"
+    assert {p.name for p in shard.iterdir() if p.is_dir()} == {first["backbone_id"], other["backbone_id"]}
+    a = ContextCache(shard / first["backbone_id"])
+    b = ContextCache(shard / other["backbone_id"])
     w = a.window_ids[:2]
     assert torch.equal(a.get(w)[:, 64:], b.get(w)[:, 64:])  # history tokens do not use the projection
     assert not torch.equal(a.get(w)[:, :64], b.get(w)[:, :64])
@@ -198,7 +207,7 @@ def test_missing_and_undecodable_images_are_skipped_with_their_reason(tmp_path, 
     assert missing_id in reason and "missing from" in reason
     assert "undecodable image 9 of 16" in reasons[broken_window["window_id"]]
     assert report == report_of(root)
-    cache = ContextCache(active_cache_dir(root))
+    cache = active_cache(root)
     assert missing_window["window_id"] not in cache  # skipped, never zero-filled
     with pytest.raises(KeyError, match=missing_window["window_id"]):
         cache.get([rows[1]["window_id"], missing_window["window_id"]])
@@ -210,23 +219,23 @@ def test_nothing_embeddable_fails_the_stage_with_the_reason(tmp_path, ingested, 
     directory = write_windows(tmp_path / "windows", rows, stores)
     with pytest.raises(StageError, match="nothing could be embedded: 6 windows, 6 skipped"):
         embed(CFG, directory, tmp_path / "cache", backbone=backbone)
-    (report_dir,) = (tmp_path / "cache").iterdir()
+    (report_dir,) = (tmp_path / "cache" / "shard-0").iterdir()
     report = json.loads((report_dir / "embed_report.json").read_text())
     assert all("undecodable" in s["reason"] for s in report["skips"])
-    assert not (tmp_path / "cache" / "active.json").exists()
+    assert not (tmp_path / "cache" / "shard-0" / "active.json").exists()
 
 
 def test_the_reader_stays_within_its_memory_bound(pooled):
     _, root, _ = pooled  # 3 shards of 2 windows, 40 KB each
-    full = ContextCache(active_cache_dir(root))
+    full = active_cache(root)
     ids = full.window_ids
     expected = full.get(ids)
     assert full.resident_bytes == 3 * 2 * 80 * 128 * 2
-    one_shard = ContextCache(active_cache_dir(root), max_resident_mb=50e3 / 2**20)
+    one_shard = active_cache(root, max_resident_mb=50e3 / 2**20)
     for w in ids * 2:
         assert torch.equal(one_shard.get([w]), expected[ids.index(w)][None])
         assert one_shard.resident_bytes <= 50e3
-    rows_only = ContextCache(active_cache_dir(root), max_resident_mb=0)  # shards bigger than the bound
+    rows_only = active_cache(root, max_resident_mb=0)  # shards bigger than the bound
     assert torch.equal(rows_only.get(ids[::-1]), expected.flip(0)) and rows_only.resident_bytes == 0
     clone = pickle.loads(pickle.dumps(full))  # e.g. a DataLoader worker: reopens its own handles
     assert torch.equal(clone.get(ids), expected)
@@ -236,11 +245,16 @@ def test_missing_cache_and_missing_windows_name_the_stage_to_run(tmp_path, monke
     with pytest.raises(FileNotFoundError, match=r"run the embed stage \(dvc repro embed\)"):
         ContextCache(tmp_path / "nope")
     with pytest.raises(FileNotFoundError, match=r"dvc repro embed"):
-        active_cache_dir(tmp_path)
+        active_cache(tmp_path)
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["profile"] = "smoke"
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
-    monkeypatch.chdir(tmp_path)  # what `python -m stages.embed` does in a checkout without data/windows
+    monkeypatch.chdir(tmp_path)  # what `python -m stages.embed 0` does in a checkout without data/windows
+    monkeypatch.setattr("sys.argv", ["stages/embed.py", "2"])
+    with pytest.raises(SystemExit):
+        run(stage_main)
+    assert "a shard of params.yaml's shards 0..1 (got 2)" in capsys.readouterr().err
+    monkeypatch.setattr("sys.argv", ["stages/embed.py", "0"])
     with pytest.raises(SystemExit) as exit_info:
         run(stage_main)
     assert exit_info.value.code == 1
@@ -269,20 +283,50 @@ def test_an_online_backbone_is_not_cached_and_runs_through_online_context(tmp_pa
     calls = forward_calls()
     report = embed(cfg, windows, tmp_path / "cache")
     assert report == {"backbone_id": HistoryOnly().backbone_id, "online": True} and forward_calls() == calls
-    active = json.loads((tmp_path / "cache" / "active.json").read_text())
-    assert active["online"] and active["directory"] is None
+    active = json.loads((tmp_path / "cache" / "shard-0" / "active.json").read_text())
+    assert active["online"] and active["directory"] is None and active["build"]["backbone"] == "history_only"
+    assert read_active(tmp_path / "cache")["directories"] == []
     with pytest.raises(FileNotFoundError, match="is online and has no cache"):
-        active_cache_dir(tmp_path / "cache")
+        active_cache(tmp_path / "cache")
     source = WindowSource(windows, HistoryOnly.input_size)
     online = OnlineContext(HistoryOnly(), source.load, source.rows)
     z = online.get(list(source.rows)[:3])
     assert z.shape == (3, 16, 64) and forward_calls() == calls + 1
 
 
-def test_the_dvc_stage_tracks_the_backbone_and_persists_the_cache():
+def test_the_dvc_stage_tracks_the_backbone_and_persists_each_shards_cache():
     stage = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["embed"]
-    assert stage["cmd"] == "python -m stages.embed"
+    assert stage["matrix"] == {"shard": "${shards}"}
+    assert stage["cmd"] == "python -m stages.embed ${item.shard}"
     deps = set(stage["deps"])
     assert {"data/windows", "truckvla/backbones", "stages/embed.py", "truckvla/cache.py"} <= deps
-    assert {"embed", "profile", "profiles.${profile}.embed"} <= set(stage["params"])
-    assert stage["outs"] == [{"data/cache": {"persist": True}}]
+    assert {"embed", "profile", "profiles.${profile}.embed", "shards"} <= set(stage["params"])
+    assert stage["outs"] == [{"data/cache/shard-${item.shard}": {"persist": True}}]
+
+
+def test_shards_hold_their_own_windows_and_the_reader_follows_shard_0s_count(tmp_path, windows, backbone):
+    """The two scenarios here are in shard 1 of 2, and in shards 1 and 2 of 3 (crc32 of the id)."""
+    one = tmp_path / "one"
+    embed(CFG, windows, one, backbone=backbone)
+    ids = active_cache(one).window_ids
+    expected = active_cache(one).get(ids)
+
+    root = tmp_path / "cache"
+    three = [embed(CFG, windows, root, backbone=backbone, shard=k, shards=3) for k in range(3)]
+    assert [r["windows"] for r in three] == [0, 3, 3] and three[0]["cached"] == 0  # an empty shard is fine
+    union = active_cache(root)
+    assert union.window_ids == ids and torch.equal(union.get(ids), expected)
+    assert len(union.directories) == 3 and read_active(root)["shards"] == 3
+
+    two = [embed(CFG, windows, root, backbone=backbone, shard=k, shards=2) for k in range(2)]
+    assert (two[1]["windows"], two[1]["reused"], two[1]["embedded"]) == (6, 3, 3)
+    assert torch.equal(active_cache(root).get(ids), expected)  # shard-2 is left over, and ignored
+    assert len(active_cache(root).directories) == 2
+
+    embed(CFG, windows, root, backbone=backbone, shard=0, shards=3)
+    with pytest.raises(FileNotFoundError, match="different embed runs"):  # shard 1 still says 2 shards
+        active_cache(root)
+    again = [embed(CFG, windows, root, backbone=backbone, shard=k, shards=3) for k in (1, 2)]
+    assert again[0]["moved_to_other_shards"] == 3 and again[0]["cached"] == 3  # its car windows left it
+    assert (again[1]["reused"], again[1]["embedded"]) == (3, 0)  # shard-2 persisted them
+    assert torch.equal(active_cache(root).get(ids), expected)

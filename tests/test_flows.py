@@ -172,8 +172,12 @@ def test_the_flow_runs_every_stage_and_fans_out_on_dask(smoke_study):
     sweep = graph.independent_groups()["sweep"]
     for member in sweep:
         assert (root / "data/sweep" / member.split("@")[1] / "metrics.json").is_file()
-    # The sweep fanned out: its members ran on both worker processes of the LocalCluster.
-    assert len({smoke_study.result["stages"][m]["worker"] for m in sweep}) == 2
+    # The matrix groups fanned out: the members of each (the synth and embed shards, the sweep) ran on
+    # both worker processes of the LocalCluster.
+    groups = graph.independent_groups()
+    assert len(groups["synth"]) == len(groups["embed"]) == 2
+    for name in ("synth", "embed", "sweep"):
+        assert len({smoke_study.result["stages"][m]["worker"] for m in groups[name]}) == 2, name
     print(f"smoke: study flow on 2 Dask workers {smoke_study.seconds:.1f} s")
 
 
@@ -195,9 +199,10 @@ def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study, tmp_path):
     assert (copy / "dvc.lock").read_bytes() == before
 
     out = dvc("repro", "--force", "split", cwd=copy).stdout  # DVC's own walk: synth -> ingest -> split
-    assert all(f"Running stage '{s}'" in out for s in ("synth", "ingest", "split")), out
+    walk = (*stage_graph(copy).independent_groups()["synth"], "ingest", "split")
+    assert all(f"Running stage '{s}'" in out for s in walk), out
     flow_lock, dvc_lock = lock(root), lock(copy)
-    for stage in ("synth", "ingest", "split"):
+    for stage in walk:
         a, b = flow_lock[stage], dvc_lock[stage]
         # the same command, params and inputs (hashes included: ingest's are synth's logs, byte for byte)
         assert (a["cmd"], a.get("params"), a["deps"]) == (b["cmd"], b.get("params"), b["deps"]), stage

@@ -2,6 +2,7 @@
 with a reason naming the file and topic, the rest is ingested, and the report counts it all."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -114,3 +115,31 @@ def test_nothing_usable_fails_the_stage(tmp_path):
 def test_a_missing_source_directory_names_the_stage_to_run(tmp_path):
     result = run_ingest(tmp_path)
     assert result.returncode == 1 and "dvc repro synth" in result.stderr
+
+
+def test_logs_in_subdirectories_give_the_same_table_and_a_repeated_file_name_is_rejected(logs, tmp_path):
+    """The synth shards write <corpus>/shard-<k>/: ingest reads at any depth, in file-name order, and a
+    window records its log's file name only, so the table does not depend on the directories."""
+    _, good, _ = logs
+    flat, nested = tmp_path / "flat", tmp_path / "nested"
+    for corpus, path in good.items():
+        (flat / "logs" / corpus).mkdir(parents=True)
+        shutil.copy(path, flat / "logs" / corpus / path.name)
+        (nested / "logs" / corpus / "shard-1").mkdir(parents=True)
+        shutil.copy(path, nested / "logs" / corpus / "shard-1" / path.name)
+    first = nested / "logs" / "car" / "shard-0" / "deeper" / good["car"].name  # sorts before shard-1/
+    first.parent.mkdir(parents=True)
+    shutil.copy(good["car"], first)
+    for root in (flat, nested):
+        result = run_ingest(root)
+        assert result.returncode == 0, result.stderr
+    tables = [pq.read_table(root / "data/windows/windows.parquet") for root in (flat, nested)]
+    assert tables[0].equals(tables[1]) and tables[0].num_rows == 3 * len(good)
+    assert set(tables[0].column("source_file").to_pylist()) == {p.name for p in good.values()}
+    for corpus in good:
+        stores = [pq.read_table(r / "data/windows/images" / f"{corpus}.parquet") for r in (flat, nested)]
+        assert stores[0].equals(stores[1]), corpus
+    (rejection,) = json.loads((nested / "data/windows/ingest_report.json").read_text())["rejections"]
+    second = nested / "logs" / "car" / "shard-1" / good["car"].name
+    assert rejection["file"] == str(second)
+    assert f"file name {good['car'].name!r} is already taken in corpus car by {first}" in rejection["reason"]

@@ -20,6 +20,7 @@ import stages.runs
 import stages.sweep
 from truckvla.backbones import forward_calls
 from truckvla.cache import OnlineContext, read_active
+from truckvla.config import load_params
 
 EXPERIMENT = "test-online-backbone"
 PARTS = ("data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
@@ -69,7 +70,8 @@ def both(smoke_workspace, tmp_path_factory, mlflow_store):
         set_smoke(online, "embed", online=True)
         before = {p.name for p in (online / "data/cache").iterdir()}
         calls = forward_calls()
-        logs["embed"] = run_stage(online, mp, mlflow_store, stages.embed.main)
+        logs["embed"] = "".join(run_stage(online, mp, mlflow_store, stages.embed.main, ("embed", str(k)))
+                                for k in load_params(online / "params.yaml").shards)
         logs["embed_calls"] = forward_calls() - calls
         logs["cache_entries"] = (before, {p.name for p in (online / "data/cache").iterdir()})
         mp.chdir(online)
@@ -84,9 +86,9 @@ def test_the_embed_stage_computes_nothing_for_an_online_backbone(both):
     cached, online, logs = both
     assert logs["embed_calls"] == 0 and "is an online backbone; no cache written" in logs["embed"]
     before, after = logs["cache_entries"]
-    assert after == before  # no new cache directory; active.json rewritten in place
+    assert after == before  # no new cache directory; each shard's active.json rewritten in place
     active = read_active(online / "data/cache")
-    assert active["online"] is True and active["directory"] is None
+    assert active["online"] is True and active["directories"] == []
     assert active["backbone_id"] == read_active(cached / "data/cache")["backbone_id"]  # same backbone
 
 

@@ -15,6 +15,7 @@ from pipeline_helpers import dvc, free_port, repo_copy, sh, spawn, stop, wait_fo
 
 from pipeline.retrain import DEPLOYMENT, take_in_new_logs
 from truckvla.config import load_params
+from truckvla.logs.files import log_files
 
 
 def new_log(path: Path, scenario_id: str, family: str, vehicle: str, params) -> Path:
@@ -35,7 +36,7 @@ def fill_drop_dir(root: Path) -> dict[str, str]:
     new_log(drop / "targeted/new-accident.mcap", "dropin-accident-0000", "accident", "truck", params)
     (drop / "general").mkdir(parents=True)
     (drop / "general/truncated.mcap").write_bytes(b"\x89MCAP0\r\n" + b"not really a log" * 64)
-    test_log = sorted((root / "data/raw/synth/test").glob("*.mcap"))[0]
+    test_log = log_files(root / "data/raw/synth/test")[0]
     shutil.copy(test_log, drop / "targeted/leaked-test-scenario.mcap")
     new_log(drop / "targeted/car-drive.mcap", "dropin-car-general-0000", "general", "car", params)
     (drop / "test").mkdir()

@@ -24,7 +24,9 @@ import stages.embed
 import stages.eval
 import stages.ingest
 import stages.split
-from truckvla.cache import REPORT_FILE, active_cache_dir
+from truckvla.cache import REPORT_FILE, active_cache_dirs
+from truckvla.config import load_params
+from truckvla.logs.files import log_files
 from truckvla.logs.mcap_reader import read_log
 
 pytestmark = pytest.mark.slow
@@ -38,7 +40,7 @@ def ros2_study(smoke_workspace, tmp_path_factory, mlflow_store):
     raw = yaml.safe_load((src / "params.yaml").read_text())
     for corpus, n in PER_CORPUS.items():
         (root / "ros2" / corpus).mkdir(parents=True)
-        for path in sorted((src / "data/raw/synth" / corpus).glob("*.mcap"))[:n]:
+        for path in log_files(src / "data/raw/synth" / corpus)[:n]:
             write_ros2_copy(read_log(path, read_scene=False), root / "ros2" / corpus / path.name)
     raw["ingest"]["sources"] = {c: str(root / "ros2" / c) for c in PER_CORPUS}
     raw["ingest"]["topics"].update(ROS2_TF_TOPICS)
@@ -50,8 +52,9 @@ def ros2_study(smoke_workspace, tmp_path_factory, mlflow_store):
         mp.chdir(root)
         mp.setenv("MLFLOW_TRACKING_URI", mlflow_store)
         mp.setenv("MLFLOW_EXPERIMENT_NAME", "test-ros2-study")
-        mp.setattr(sys, "argv", ["stage"])
-        for stage in (stages.ingest, stages.split, stages.embed, stages.eval):
+        for stage, argv in ((stages.ingest, []), (stages.split, []),
+                            *((stages.embed, [str(k)]) for k in raw["shards"]), (stages.eval, [])):
+            mp.setattr(sys, "argv", ["stage", *argv])
             stage.main()
     return root, src, out.getvalue()
 
@@ -75,11 +78,10 @@ def test_split_embed_and_eval_run_on_the_ros2_corpus(ros2_study):
     manifest = json.loads((root / "data/splits/manifest.json").read_text())
     test_ids = {p.stem for p in (root / "ros2/test").glob("*.mcap")}
     assert set(manifest["corpora"]["test"]["test"]) == test_ids
-    embed_report = json.loads((active_cache_dir(root / "data/cache") / REPORT_FILE).read_text())
+    shards = [json.loads((d / REPORT_FILE).read_text()) for d in active_cache_dirs(root / "data/cache")]
     n = 3 * sum(PER_CORPUS.values())
-    assert (embed_report["skipped"], embed_report["embedded"], embed_report["cached"]) == (0, n, n), (
-        embed_report
-    )
+    totals = tuple(sum(r[k] for r in shards) for k in ("skipped", "embedded", "cached"))
+    assert totals == (0, n, n) and len(shards) == len(load_params(root / "params.yaml").shards)
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
     assert set(metrics["methods"]) == set(stages.eval.METHODS)
     assert all(

@@ -1,12 +1,21 @@
 """Safety audit of 200 simulated drives (both vehicles, all families) and the truck-vs-car report."""
 
+import json
+
 import numpy as np
 import pytest
 
 from truckvla.world.scenarios import make_scenario, scenario_specs
 from truckvla.world.simulate import simulate_scenario
 from truckvla.world.types import FAMILIES
-from truckvla.world.validation import drive_checks, lane_changes, plot_world_validation, world_validation
+from truckvla.world.validation import (
+    drive_checks,
+    drive_samples,
+    lane_changes,
+    plot_world_validation,
+    validation_from_samples,
+    world_validation,
+)
 from truckvla.world.vehicles import limits_for
 
 N_PER = {"construction": 34, "accident": 33, "general": 33}  # x 2 vehicles = 200 drives
@@ -83,6 +92,9 @@ def test_world_validation_report_and_plot(audited, tmp_path):
         assert r["work_zone_clearance_m"]["n"] > 0 and r["work_zone_clearance_m"]["p10"] > 0.0
     # the trailer tracks inside the tractor on curves; a car's rear axle barely does
     assert report["truck"]["off_tracking_m"]["mean"] > 5 * report["car"]["off_tracking_m"]["mean"] > 0
+    # what the synth shards write and synth_report merges: the same report whatever the split and order
+    samples = json.loads(json.dumps([drive_samples(d) for d, _ in audited[::4]]))
+    assert validation_from_samples(samples[1::2] + samples[0::2][::-1]) == report
     path = tmp_path / "world.png"
     plot_world_validation(report, path)
     assert path.stat().st_size > 5_000

@@ -1,16 +1,18 @@
 """The context cache: every window's frozen-backbone tokens, written once, read by every training run.
 
-On disk, ``<root>/<backbone-id>/`` (root is ``data/cache`` in the pipeline):
-  backbone.json              the backbone's id, name, config, n_tokens, dim and token layout
-  shard-00000.safetensors    tensor ``z``: fp16 [rows, n_tokens, dim]; metadata ``window_ids`` (JSON)
-  shard-00001.safetensors    ...
-  index.parquet              window_id, shard (file name), row, content (hash of the window's inputs)
-  embed_report.json          what the last embed run did (written by the stage)
-and ``<root>/active.json`` names the backbone the embed stage last wrote.
+The embed stage runs one member per shard of scenarios (params `shards`); member k writes
+``<root>/shard-<k>/`` (root is ``data/cache`` in the pipeline), holding its windows only:
+  active.json                the backbone this member last wrote, and the shard count it ran under
+  <backbone-id>/backbone.json            the backbone's id, name, config, n_tokens, dim and token layout
+  <backbone-id>/shard-00000.safetensors  tensor ``z``: fp16 [rows, n_tokens, dim]; metadata ``window_ids``
+  <backbone-id>/shard-00001.safetensors  ... (file shards of ``embed.shard_windows`` windows)
+  <backbone-id>/index.parquet            window_id, shard (file name), row, content (hash of the inputs)
+  <backbone-id>/embed_report.json        what the member's last run did (written by the stage)
 
-:class:`CacheWriter` appends shards and rewrites the index after each (an interrupted run keeps what
-it finished). :class:`ContextCache` is the random-access reader; :class:`OnlineContext` gives the
-same ``get`` for an online backbone, running it per batch.
+:class:`CacheWriter` appends file shards to one directory and rewrites its index after each (an
+interrupted run keeps what it finished). Readers go through :func:`read_active` (the active backbone
+over every shard) and :func:`active_cache` (:class:`ContextCache` over the union of the shards'
+directories); :class:`OnlineContext` gives the same ``get`` for an online backbone, running it per batch.
 """
 
 from __future__ import annotations
@@ -45,38 +47,71 @@ def _write_json(path: Path, payload: dict) -> None:
     tmp.replace(path)
 
 
-def active_cache_dir(root: str | Path = "data/cache") -> Path:
-    """The directory of the backbone the embed stage last wrote (from ``<root>/active.json``)."""
-    root = Path(root)
-    path = root / ACTIVE_FILE
-    active = read_active(root)
-    if active.get("online"):
-        raise FileNotFoundError(f"{path}: the active backbone {active['backbone_id']} is online and has no "
-                                "cache; build it (truckvla.backbones.build_backbone) and read contexts "
-                                "through truckvla.cache.OnlineContext")
-    return root / active["directory"]
+def shard_root(root: str | Path, shard: int) -> Path:
+    """What embed member ``shard`` writes under ``root``."""
+    return Path(root) / f"shard-{shard}"
 
 
 def read_active(root: str | Path = "data/cache") -> dict[str, Any]:
-    """``<root>/active.json``: {"backbone_id", "online", "directory" (None when online), "build" (online:
-    the `embed` config that rebuilds the backbone, truckvla.backbones.build_backbone)}."""
-    path = Path(root) / ACTIVE_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: no context cache under {root}; {RUN_EMBED}")
-    return json.loads(path.read_text())
+    """The active backbone over every shard under ``root``: {"backbone_id", "online", "shards" (the
+    count), "directories" (each shard's cache directory; empty when online), "build" (online: the
+    `embed` config that rebuilds the backbone, truckvla.backbones.build_backbone)}.
 
-
-def set_active(root: str | Path, backbone: dict[str, Any], build: dict[str, Any] | None = None) -> None:
-    """Record ``backbone`` (its backbone.json payload) as the active one under ``root``; an online one
-    also records ``build``, the config that rebuilds it inside training and evaluation."""
+    Shard 0's active.json gives the shard count the embed members last ran under (directories of other
+    shard counts are ignored); every shard must name the same backbone and count. FileNotFoundError
+    naming the stage to run otherwise."""
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    first = shard_root(root, 0) / ACTIVE_FILE
+    if not first.is_file():
+        raise FileNotFoundError(f"{first} not found: no context cache under {root}; {RUN_EMBED}")
+    active = json.loads(first.read_text())
+    directories = []
+    for shard in range(active["shards"]):
+        path = shard_root(root, shard) / ACTIVE_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found: {first} names {active['shards']} shards; {RUN_EMBED}")
+        found = json.loads(path.read_text())
+        if (found["backbone_id"], found["online"], found["shards"]) != (
+                active["backbone_id"], active["online"], active["shards"]):
+            raise FileNotFoundError(
+                f"{path} names backbone {found['backbone_id']} of {found['shards']} shards, {first} "
+                f"{active['backbone_id']} of {active['shards']}: the shards are from different embed "
+                f"runs; {RUN_EMBED}")
+        if not active["online"]:
+            directories.append(shard_root(root, shard) / found["directory"])
+    out = {k: active[k] for k in ("backbone_id", "online", "shards")}
+    return {**out, "directories": directories, **({"build": active["build"]} if active["online"] else {})}
+
+
+def active_cache_dirs(root: str | Path = "data/cache") -> list[Path]:
+    """The cache directory of every shard of the active backbone under ``root``."""
+    active = read_active(root)
+    if active["online"]:
+        raise FileNotFoundError(f"{Path(root)}: the active backbone {active['backbone_id']} is online and "
+                                "has no cache; build it (truckvla.backbones.build_backbone) and read "
+                                "contexts through truckvla.cache.OnlineContext")
+    return active["directories"]
+
+
+def active_cache(root: str | Path = "data/cache", max_resident_mb: float = 256) -> ContextCache:
+    """The one reader of the active backbone's contexts: every shard's windows."""
+    return ContextCache(active_cache_dirs(root), max_resident_mb)
+
+
+def set_active(root: str | Path, backbone: dict[str, Any], build: dict[str, Any] | None = None,
+               shard: int = 0, shards: int = 1) -> None:
+    """Record ``backbone`` (its backbone.json payload) as the one embed member ``shard`` of ``shards``
+    wrote under ``root``; an online one also records ``build``, the config that rebuilds it inside
+    training and evaluation."""
+    directory = shard_root(root, shard)
+    directory.mkdir(parents=True, exist_ok=True)
     online = bool(backbone.get("online"))
     if online and build is None:
         raise ValueError(f"online backbone {backbone['backbone_id']}: set_active needs its build config")
-    _write_json(root / ACTIVE_FILE, {"backbone_id": backbone["backbone_id"], "online": online,
-                                     "directory": None if online else backbone["backbone_id"],
-                                     **({"build": build} if online else {})})
+    _write_json(directory / ACTIVE_FILE, {"backbone_id": backbone["backbone_id"], "online": online,
+                                          "directory": None if online else backbone["backbone_id"],
+                                          "shard": shard, "shards": shards,
+                                          **({"build": build} if online else {})})
 
 
 def read_index(directory: Path) -> dict[str, tuple[str, int, str]]:
@@ -170,32 +205,51 @@ class CacheWriter:
 
 
 class ContextCache:
-    """Random-access reader of data/cache/<backbone-id>/ (safetensors fp16 shards + parquet index).
+    """Random-access reader of one or more cache directories (``<backbone-id>/``: safetensors fp16 file
+    shards + parquet index): the union of their windows, e.g. every embed shard's (:func:`active_cache`).
 
-    Shards are opened lazily with ``safe_open`` and kept open; a decoded shard is kept in an LRU
-    bounded by ``max_resident_mb`` (default 256 MB, 12 shards of 1024 default windows), so memory stays
-    bounded whatever the cache size. A shard larger than the bound is read row by row instead.
+    File shards are opened lazily with ``safe_open`` and kept open; a decoded one is kept in an LRU
+    bounded by ``max_resident_mb`` (default 256 MB, 12 files of 1024 default windows), so memory stays
+    bounded whatever the cache size. A file larger than the bound is read row by row instead.
     Picklable: a copy (e.g. in a DataLoader worker) reopens its own handles.
     """
 
-    def __init__(self, directory: str | Path, max_resident_mb: float = 256):
-        self.directory = Path(directory)
-        meta, index = self.directory / BACKBONE_FILE, self.directory / INDEX_FILE
-        if not meta.is_file() or not index.is_file():
-            raise FileNotFoundError(f"{self.directory}: no context cache here ({BACKBONE_FILE} and "
-                                    f"{INDEX_FILE} expected); {RUN_EMBED}")
-        self.backbone: dict[str, Any] = json.loads(meta.read_text())
+    def __init__(self, directories: str | Path | Sequence[str | Path], max_resident_mb: float = 256):
+        if isinstance(directories, str | Path):
+            directories = [directories]
+        self.directories = [Path(d) for d in directories]
+        if not self.directories:
+            raise FileNotFoundError(f"no context cache directories given; {RUN_EMBED}")
+        self._files: list[Path] = []
+        self._loc: dict[str, tuple[int, int]] = {}
+        where: dict[str, Path] = {}
+        for directory in self.directories:
+            meta, index = directory / BACKBONE_FILE, directory / INDEX_FILE
+            if not meta.is_file() or not index.is_file():
+                raise FileNotFoundError(f"{directory}: no context cache here ({BACKBONE_FILE} and "
+                                        f"{INDEX_FILE} expected); {RUN_EMBED}")
+            backbone = json.loads(meta.read_text())
+            if directory == self.directories[0]:
+                self.backbone: dict[str, Any] = backbone
+            elif backbone["backbone_id"] != self.backbone["backbone_id"]:
+                raise ValueError(f"{directory} holds backbone {backbone['backbone_id']}, "
+                                 f"{self.directories[0]} {self.backbone['backbone_id']}")
+            t = pq.read_table(index, columns=["window_id", "shard", "row"])
+            names = t.column("shard").to_pylist()
+            number = {s: len(self._files) + i for i, s in enumerate(sorted(set(names)))}
+            self._files += [directory / s for s in sorted(set(names))]
+            for w, name, r in zip(t.column("window_id").to_pylist(), names, t.column("row").to_pylist(),
+                                  strict=True):
+                if w in where:
+                    raise ValueError(f"window {w!r} is cached in both {where[w]} and {directory}: the embed "
+                                     f"shards are from different runs; {RUN_EMBED}")
+                where[w] = directory
+                self._loc[w] = (number[name], r)
         self.backbone_id: str = self.backbone["backbone_id"]
         self.n_tokens: int = int(self.backbone["n_tokens"])
         self.dim: int = int(self.backbone["dim"])
         self.max_resident_bytes = int(max_resident_mb * 2**20)
-        t = pq.read_table(index, columns=["window_id", "shard", "row"])
-        self.window_ids: list[str] = t.column("window_id").to_pylist()
-        shards = t.column("shard").to_pylist()
-        self._shard_names = sorted(set(shards))
-        number = {s: i for i, s in enumerate(self._shard_names)}
-        rows = t.column("row").to_pylist()
-        self._loc = {w: (number[s], r) for w, s, r in zip(self.window_ids, shards, rows, strict=True)}
+        self.window_ids: list[str] = sorted(self._loc)
         self._reset()
 
     def _reset(self) -> None:
@@ -221,9 +275,9 @@ class ContextCache:
 
     def _handle(self, shard: int):
         if shard not in self._handles:
-            path = self.directory / self._shard_names[shard]
+            path = self._files[shard]
             if not path.is_file():
-                raise FileNotFoundError(f"{path}: shard named by {self.directory / INDEX_FILE} is missing; "
+                raise FileNotFoundError(f"{path}: shard named by {path.parent / INDEX_FILE} is missing; "
                                         f"{RUN_EMBED} to rebuild it")
             self._handles[shard] = safe_open(str(path), framework="pt")
         return self._handles[shard]
@@ -259,7 +313,8 @@ class ContextCache:
             try:
                 shard, row = self._loc[w]
             except KeyError:
-                raise KeyError(f"window {w!r} is not in the context cache {self.directory} "
+                where = ", ".join(str(d) for d in self.directories)
+                raise KeyError(f"window {w!r} is not in the context cache {where} "
                                f"({len(self)} windows); re-run the embed stage (dvc repro embed)") from None
             slots, rows = by_shard.setdefault(shard, ([], []))
             slots.append(i)
@@ -309,6 +364,5 @@ def cache_bytes(directory: str | Path) -> int:
     return sum(p.stat().st_size for p in Path(directory).iterdir() if p.is_file())
 
 
-__all__ = ["ContextCache", "CacheWriter", "OnlineContext", "active_cache_dir", "read_active", "set_active",
-           "read_index",
-           "cache_bytes"]
+__all__ = ["ContextCache", "CacheWriter", "OnlineContext", "active_cache", "active_cache_dirs", "cache_bytes",
+           "read_active", "read_index", "set_active", "shard_root"]

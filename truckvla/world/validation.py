@@ -170,28 +170,42 @@ def _stats(x) -> dict:
     }
 
 
+def drive_samples(drive: Drive) -> dict:
+    """One drive's contribution to `world_validation`, JSON-ready: the synth shards write these and
+    `validation_from_samples` merges them."""
+    return {
+        "scenario_id": drive.spec.scenario_id,
+        "vehicle": drive.spec.vehicle,
+        "lane_change_s": [float(dur) for _, dur in lane_changes(drive)],
+        "max_decel_mps2": float(max(-np.diff(drive.ego[:, 3]).min() / np.diff(drive.t).min(), 0.0)),
+        "work_zone_clearance_m": [float(x) for x in work_zone_clearance(drive)],
+        "off_tracking_m": [float(x) for x in off_tracking(drive)],
+    }
+
+
+def validation_from_samples(samples: list[dict]) -> dict:
+    """`world_validation` of the drives whose `drive_samples` these are, in any order: the drives are
+    taken sorted by scenario_id, so the means do not depend on which process made which."""
+    samples = sorted(samples, key=lambda d: d["scenario_id"])
+    report = {}
+    for vehicle in ("truck", "car"):
+        ds = [d for d in samples if d["vehicle"] == vehicle]
+        if not ds:
+            continue
+        report[vehicle] = {
+            "drives": len(ds),
+            "lane_change_s": _stats([x for d in ds for x in d["lane_change_s"]]),
+            "max_decel_mps2": _stats([d["max_decel_mps2"] for d in ds]),
+            "work_zone_clearance_m": _stats([x for d in ds for x in d["work_zone_clearance_m"]]),
+            "off_tracking_m": _stats([x for d in ds for x in d["off_tracking_m"]]),
+        }
+    return report
+
+
 def world_validation(drives: list[Drive]) -> dict:
     """Truck vs car: lane-change duration, max deceleration, lateral clearance to cones/barrels
     passing a work zone, off-tracking on curves. Each entry has n, mean, p10, p90."""
-    report = {}
-    for vehicle in ("truck", "car"):
-        ds = [d for d in drives if d.spec.vehicle == vehicle]
-        if not ds:
-            continue
-        lc, decel, clear, offt = [], [], [], []
-        for d in ds:
-            lc += [dur for _, dur in lane_changes(d)]
-            decel.append(max(-np.diff(d.ego[:, 3]).min() / np.diff(d.t).min(), 0.0))
-            clear += list(work_zone_clearance(d))
-            offt += list(off_tracking(d))
-        report[vehicle] = {
-            "drives": len(ds),
-            "lane_change_s": _stats(lc),
-            "max_decel_mps2": _stats(decel),
-            "work_zone_clearance_m": _stats(clear),
-            "off_tracking_m": _stats(offt),
-        }
-    return report
+    return validation_from_samples([drive_samples(d) for d in drives])
 
 
 def plot_world_validation(report: dict, path_png) -> None:

@@ -1,0 +1,62 @@
+"""DVC stage `synth_report`: the synth shards' reports and samples -> one report over every drive.
+
+Reads data/raw/synth/shards/shard-<k>/{report,samples}.json of every shard 0..n-1 (the top-level
+`shards`) and writes
+  data/raw/synth/world_validation.json/.png  what separates the truck from the car in the generated
+                                             drives (truckvla.world.validation), over all shards
+  data/raw/synth/synth_report.json           scenarios per corpus, images, MB, and each shard's seconds
+The drives are merged sorted by scenario_id, so both files are the same for any shard count.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from stages.common import StageError, params, run, write_json
+from truckvla.world.validation import plot_world_validation, validation_from_samples
+
+OUT = Path("data/raw/synth")
+SHARDS = OUT / "shards"  # written by stages/synth.py
+
+
+def read_shard(shard: int, n_shards: int) -> tuple[dict, list[dict]]:
+    directory = SHARDS / f"shard-{shard}"
+    try:
+        report = json.loads((directory / "report.json").read_text())
+        samples = json.loads((directory / "samples.json").read_text())["drives"]
+    except FileNotFoundError as e:
+        raise StageError(f"{e.filename} not found: run synth shard {shard} (dvc repro synth@{shard})"
+                         ) from None
+    if report["shards"] != n_shards:
+        raise StageError(f"{directory / 'report.json'} was written for {report['shards']} shards, "
+                         f"params.yaml has {n_shards}: run the synth shards (dvc repro synth)")
+    return report, samples
+
+
+def main() -> None:
+    n_shards = len(params().shards)
+    reports, samples = [], []
+    for shard in range(n_shards):
+        report, found = read_shard(shard, n_shards)
+        reports.append(report)
+        samples += found
+    validation = validation_from_samples(samples)
+    write_json(OUT / "world_validation.json", validation)
+    plot_world_validation(validation, OUT / "world_validation.png")  # empty panels when synth is disabled
+    scenarios = {corpus: sum(r["scenarios"][corpus] for r in reports) for corpus in reports[0]["scenarios"]}
+    total, n_bytes = sum(scenarios.values()), sum(r["bytes"] for r in reports)
+    write_json(OUT / "synth_report.json", {
+        "scenarios": scenarios,
+        "images": sum(r["images"] for r in reports),
+        "mb_total": round(n_bytes / 1e6, 2),
+        "kb_per_scenario": round(n_bytes / max(total, 1) / 1e3, 1),
+        "shards": [{k: r[k] for k in ("shard", "seconds", "scenarios_per_s", "images_per_s")}
+                   | {"scenarios": sum(r["scenarios"].values())} for r in reports],
+        "shard_seconds": round(sum(r["seconds"] for r in reports), 2),  # summed: the work, not the wall time
+    })
+    print(f"synth_report: {total} scenarios in {n_shards} shards, {n_bytes / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    run(main)
