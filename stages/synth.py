@@ -14,6 +14,7 @@ With `synth.enabled: false` (real logs configured) it writes only empty director
 from __future__ import annotations
 
 import multiprocessing
+import resource
 import shutil
 import sys
 import time
@@ -74,14 +75,19 @@ def main() -> None:
     jobs = [(spec, str(OUT / corpus / f"shard-{shard}" / f"{spec.scenario_id}.mcap"), cfg)
             for corpus, corpus_specs_ in mine.items() for spec in corpus_specs_]
     start, sizes, images, samples = time.perf_counter(), [], 0, []
+    cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     if jobs:
-        with multiprocessing.get_context("fork").Pool(min(workers(cfg.workers), len(jobs))) as pool:
-            for size, n_images, found in tqdm(pool.imap_unordered(synth_one, jobs), total=len(jobs),
-                                              desc=f"synth shard {shard}", unit="scenario"):
-                sizes.append(size)
-                images += n_images
-                samples.append(found)
+        pool = multiprocessing.get_context("fork").Pool(min(workers(cfg.workers), len(jobs)))
+        for size, n_images, found in tqdm(pool.imap_unordered(synth_one, jobs), total=len(jobs),
+                                          desc=f"synth shard {shard}", unit="scenario"):
+            sizes.append(size)
+            images += n_images
+            samples.append(found)
+        pool.close()
+        pool.join()  # the workers exit and are reaped, so RUSAGE_CHILDREN holds their CPU time
     seconds = time.perf_counter() - start
+    cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_seconds = cpu.ru_utime + cpu.ru_stime - cpu_before.ru_utime - cpu_before.ru_stime
     write_json(SHARDS / f"shard-{shard}" / "samples.json",
                {"drives": sorted(samples, key=lambda d: d["scenario_id"])})
     write_json(SHARDS / f"shard-{shard}" / "report.json", {
@@ -94,6 +100,8 @@ def main() -> None:
         "seconds": round(seconds, 2),
         "scenarios_per_s": round(len(jobs) / seconds, 2) if jobs else None,
         "images_per_s": round(images / seconds, 1) if jobs else None,
+        "cpu_seconds": round(cpu_seconds, 1),  # the workers' CPU time: independent of the machine's load
+        "scenarios_per_cpu_s": round(len(jobs) / cpu_seconds, 3) if jobs else None,
     })
     if not cfg.enabled:
         print("synth.enabled is false: no synthetic logs written (ingest.sources point at real logs)")

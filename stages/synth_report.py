@@ -51,7 +51,8 @@ def main() -> None:
         "images": sum(r["images"] for r in reports),
         "mb_total": round(n_bytes / 1e6, 2),
         "kb_per_scenario": round(n_bytes / max(total, 1) / 1e3, 1),
-        "shards": [{k: r[k] for k in ("shard", "seconds", "scenarios_per_s", "images_per_s")}
+        "shards": [{k: r[k] for k in ("shard", "seconds", "scenarios_per_s", "images_per_s", "cpu_seconds",
+                                      "scenarios_per_cpu_s")}
                    | {"scenarios": sum(r["scenarios"].values())} for r in reports],
         "shard_seconds": round(sum(r["seconds"] for r in reports), 2),  # summed: the work, not the wall time
     })
