@@ -23,10 +23,13 @@ class StageFailed(RuntimeError):
     """`dvc repro` of one stage failed; the message names the stage and quotes the end of its log."""
 
     def __init__(self, stage: str, returncode: int, log: Path, tail: list[str]):
-        self.stage, self.returncode, self.log = stage, returncode, log
+        self.stage, self.returncode, self.log, self.tail = stage, returncode, log, tail
         quoted = "\n".join(f"  | {line}" for line in tail)
         super().__init__(f"stage '{stage}' failed (dvc exit status {returncode}); "
                          f"last lines of {log}:\n{quoted}")
+
+    def __reduce__(self):  # pickled by a Dask worker back to the flow: rebuild from the fields
+        return StageFailed, (self.stage, self.returncode, self.log, self.tail)
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,18 @@ def known_scenarios(root: Path, pending: list[dict]) -> dict[str, str]:
     return known
 
 
+def known_files(root: Path) -> set[tuple[str, str]]:
+    """(corpus, file name) of every ingested log: ingest reads one log per file name and corpus."""
+    import pyarrow.parquet as pq
+
+    windows = root / "data/windows/windows.parquet"
+    if not windows.is_file():
+        return set()
+    table = pq.read_table(windows, columns=["corpus", "source_file"])
+    return {(c, Path(f).name) for c, f in zip(table.column("corpus").to_pylist(),
+                                               table.column("source_file").to_pylist(), strict=True)}
+
+
 def check_log(path: Path, corpus: str | None, params: Params,
               known: dict[str, str]) -> tuple[str | None, set]:
     """(why the log cannot join `corpus`, or None; its scenario ids)."""
@@ -113,7 +125,7 @@ def take_in_new_logs(root: str) -> Intake:
     quarantine_dir = root_path / cfg.quarantine_dir
     pending_file = drop / PENDING
     pending = read_pending(pending_file)
-    known = known_scenarios(root_path, pending)
+    known, names = known_scenarios(root_path, pending), known_files(root_path)
     intake = Intake()
     for path in sorted(drop.rglob("*.mcap")) if drop.is_dir() else []:
         relative = path.relative_to(drop)
@@ -122,6 +134,8 @@ def take_in_new_logs(root: str) -> Intake:
         target = accepted_dir / str(corpus) / path.name
         if reason is None and target.exists():
             reason = f"a log named {path.name} was already accepted into {corpus}"
+        if reason is None and (corpus, path.name) in names:
+            reason = f"a log named {path.name} is already in corpus {corpus}: give it its own file name"
         if reason is not None:
             intake.quarantined.append(quarantine(path, corpus, reason, quarantine_dir))
             logger.warning("quarantined %s: %s", relative, reason)

@@ -140,7 +140,7 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
     try:
         result = train_steering(module, expert, train, val, contexts, cfg, out_dir, reference=reference,
                                 init_val=sft_val, meta={"model": name, "init": init_id,
-                                                        "backbone": inputs.cache.backbone_id,
+                                                        "backbone": inputs.backbone_id,
                                                         "inference": inference_settings(p, spec)},
                                 log=tracked, desc=name, device=device, amp=p.compute.amp)
     except NonFiniteLossError as e:

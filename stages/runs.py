@@ -46,7 +46,8 @@ METRICS_FILE = "metrics.json"
 class Inputs:
     manifest: dict
     table: WindowTable  # the window table (targets are computed per selected split)
-    cache: ContextSource  # its backbone_id names the backbone
+    cache: ContextSource
+    backbone_id: str
     data_tags: dict[str, str]  # data.hash and per-input md5s (MLflow tags, resume fingerprint)
 
 
@@ -98,7 +99,7 @@ def load_inputs() -> Inputs:
     manifest = json.loads(MANIFEST.read_text())
     table = read_window_table(WINDOWS)
     tags = data_hashes({"windows": WINDOWS, "splits": MANIFEST, **pins})
-    return Inputs(manifest, table, source, tags)
+    return Inputs(manifest, table, source, source.backbone_id, tags)
 
 
 def split_windows(inputs: Inputs, corpus: str, side: str, scenario_ids: list[str] | None = None) -> WindowSet:
@@ -205,7 +206,7 @@ def train_model(
         "n_params": expert.n_params(),
         "context_tokens": inputs.cache.n_tokens,
         "context_dim": inputs.cache.dim,
-        "backbone": inputs.cache.backbone_id,
+        "backbone": inputs.backbone_id,
         "device": describe(device),
         "amp": params.compute.amp,
     }
@@ -228,7 +229,7 @@ def train_model(
             work_dir=work_dir,
             init=init,
             fingerprint_extra=inputs.data_tags,
-            meta={"model": name, "backbone": inputs.cache.backbone_id,
+            meta={"model": name, "backbone": inputs.backbone_id,
                   "inference": inference_settings(expert)},
             log=run,
             progress=progress,

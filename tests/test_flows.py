@@ -237,3 +237,15 @@ def test_the_study_registers_its_fvs_model_as_the_first_champion(smoke_study):
     methods = json.loads((root / "data/eval/metrics.json").read_text())["methods"]
     test = methods[champion.tags["variant"]]["k1"]["ade@6.4s"]["mean"]
     assert float(champion.tags["test_ade_6.4s"]) == pytest.approx(test, abs=1e-6)  # logged, for information
+
+
+def test_a_stage_failure_survives_the_trip_back_from_a_dask_worker():
+    """Dask pickles a task's exception in the worker process; the flow must get the same message."""
+    import pickle
+
+    from pipeline.dvc import StageFailed
+
+    failed = StageFailed("sft", 1, Path("data/logs/sft.log"), ["Traceback ...", "AttributeError: x"])
+    again = pickle.loads(pickle.dumps(failed))
+    assert str(again) == str(failed)
+    assert (again.stage, again.returncode, again.tail) == ("sft", 1, failed.tail)

@@ -39,6 +39,8 @@ def fill_drop_dir(root: Path) -> dict[str, str]:
     test_log = log_files(root / "data/raw/synth/test")[0]
     shutil.copy(test_log, drop / "targeted/leaked-test-scenario.mcap")
     new_log(drop / "targeted/car-drive.mcap", "dropin-car-general-0000", "general", "car", params)
+    taken = log_files(root / "data/raw/synth/targeted")[0].name  # a new drive, an ingested log's name
+    new_log(drop / "targeted" / taken, "dropin-accident-0001", "accident", "truck", params)
     (drop / "test").mkdir()
     shutil.copy(test_log, drop / "test" / test_log.name)
     return {
@@ -46,6 +48,7 @@ def fill_drop_dir(root: Path) -> dict[str, str]:
         "truncated.mcap": "ingest rejected it",
         "leaked-test-scenario.mcap": f"scenario {test_log.stem} is already in corpus test",
         "car-drive.mcap": "ego vehicle ['car'] does not match corpus targeted (truck)",
+        taken: f"a log named {taken} is already in corpus targeted",
         test_log.name: "not in a training corpus directory (car, targeted, general): new logs never join "
                        "the test corpus",
     }
