@@ -11,13 +11,14 @@ Readers see every shard's windows through truckvla.cache.active_cache. Increment
 inputs (history + image bytes) are already cached under this backbone id is not recomputed; a changed
 backbone config is a new id, hence a new directory. A window with an image missing from the image
 store or not decodable is skipped with its reason (never zero-filled); the member fails only when
-none of its current windows has a context. A window of another shard (the
-shard count changed) leaves this shard's index, and is encoded by its own shard.
+none of its current windows has a context. A window of another shard (the shard count changed) leaves
+this shard's index, and is encoded by its own shard.
 
 Work is spread over `embed.workers` processes of one torch thread each (measured faster on 2 cores than
-one process with 2 threads, see bench/embed.py). Every backbone forward is one window
-(truckvla/backbones/efficientnet_lite.py), so a window's bits depend neither on the worker count nor on
-which windows share its task or shard (tests/test_shards.py checks 1 against 3 shards).
+one process with 2 threads, see bench/embed.py). The network runs one window at a time
+(truckvla/backbones/efficientnet_lite.py) and a window's tokens are bit-identical alone or in a batch
+(tests/test_backbones.py), so they depend neither on the worker count nor on which windows share its
+task or shard (tests/test_shards.py compares 1 and 3 shards); no batch needs padding.
 """
 
 from __future__ import annotations
