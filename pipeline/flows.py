@@ -6,10 +6,11 @@ Each task runs `dvc --wait-for-lock repro --single-item <stage>` (pipeline/dvc.p
 what is stale and the flow leaves the same `dvc.lock` as `dvc repro`. The stages and their edges come
 from DVC itself. A stage starts as soon as every stage it depends on has finished, with as many stage
 tasks in flight as the task runner has workers (threads, or a Dask cluster through prefect-dask;
-`orchestration` in params.yaml): the sweep's members fill the workers around the SFT -> FVS -> eval
-chain instead of waiting for it. Among ready stages the one with the longest path still behind it
-starts first. Failed tasks are retried with exponential backoff; a failure names the stage and quotes
-the end of its log (`orchestration.log_dir`), and only the stages downstream of it are not run.
+`orchestration` in params.yaml; docs/cluster.md): the synth and embed shards run side by side, and the
+sweep's members fill the workers around the SFT -> FVS -> eval chain instead of waiting for it. Among
+ready stages the one with the longest path still behind it starts first. Failed tasks are retried with
+exponential backoff; a failure names the stage and quotes the end of its log (`orchestration.log_dir`),
+and only the stages downstream of it are not run.
 At the end the study is recorded in MLflow (a `study-flow` run with the eval metrics, dvc.lock and
 the report as artifacts) and its FVS policy is registered as an MLflow Model (pipeline/registry.py).
 """

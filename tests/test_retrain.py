@@ -15,6 +15,7 @@ from pipeline_helpers import dvc, free_port, repo_copy, sh, spawn, stop, wait_fo
 
 from pipeline.retrain import DEPLOYMENT, take_in_new_logs
 from truckvla.config import load_params
+from truckvla.logs.files import log_files
 
 
 def new_log(path: Path, scenario_id: str, family: str, vehicle: str, params) -> Path:
@@ -35,9 +36,11 @@ def fill_drop_dir(root: Path) -> dict[str, str]:
     new_log(drop / "targeted/new-accident.mcap", "dropin-accident-0000", "accident", "truck", params)
     (drop / "general").mkdir(parents=True)
     (drop / "general/truncated.mcap").write_bytes(b"\x89MCAP0\r\n" + b"not really a log" * 64)
-    test_log = sorted((root / "data/raw/synth/test").glob("*.mcap"))[0]
+    test_log = log_files(root / "data/raw/synth/test")[0]
     shutil.copy(test_log, drop / "targeted/leaked-test-scenario.mcap")
     new_log(drop / "targeted/car-drive.mcap", "dropin-car-general-0000", "general", "car", params)
+    taken = log_files(root / "data/raw/synth/targeted")[0].name  # a new drive, an ingested log's name
+    new_log(drop / "targeted" / taken, "dropin-accident-0001", "accident", "truck", params)
     (drop / "test").mkdir()
     shutil.copy(test_log, drop / "test" / test_log.name)
     return {
@@ -45,6 +48,7 @@ def fill_drop_dir(root: Path) -> dict[str, str]:
         "truncated.mcap": "ingest rejected it",
         "leaked-test-scenario.mcap": f"scenario {test_log.stem} is already in corpus test",
         "car-drive.mcap": "ego vehicle ['car'] does not match corpus targeted (truck)",
+        taken: f"a log named {taken} is already in corpus targeted",
         test_log.name: "not in a training corpus directory (car, targeted, general): new logs never join "
                        "the test corpus",
     }
