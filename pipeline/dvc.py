@@ -8,6 +8,7 @@ independent stages (the sweep's matrix members) started at once really run in pa
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -117,6 +118,13 @@ def run_dvc(root: str | Path, *args: str, hint: str = "") -> str:
         raise DvcFailed(f"`dvc {' '.join(args)}` in {root} failed (exit status {done.returncode}): {out}"
                         + (f"\n{hint}" if hint else ""))
     return done.stdout
+
+
+def stale_stages(root: str | Path) -> set[str]:
+    """The pipeline stages `dvc status` finds changed (command, params, deps or outs), by address.
+    A stage downstream of a stale one is not listed until that one has run: the caller adds those."""
+    status = json.loads(run_dvc(root, "status", "--json") or "{}")
+    return {name for name in status if not name.endswith(".dvc")}  # .dvc files are data, not stages
 
 
 def log_path(root: str | Path, log_dir: str, stage: str) -> Path:

@@ -35,7 +35,7 @@ from prefect.runtime import task_run
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
-from pipeline.dvc import StageFailed, repro, stage_graph
+from pipeline.dvc import StageFailed, repro, stage_graph, stale_stages
 from truckvla.config import PROFILES, OrchestrationConfig, Params, load_params
 
 
@@ -97,22 +97,33 @@ def repro_stage(root: str, stage: str, log_dir: str, force: bool = False) -> dic
 def study(root: str = ".", force: list[str] | None = None, record: bool = True) -> dict:
     """Every stage of `root/dvc.yaml` through DVC; `force` names stages to rerun even if DVC finds them
     up to date. The stages downstream of a failed one are not run; the others go on. Returns
-    {"stages": {stage: result}, "seconds", "decision"}."""
+    {"stages": {stage: result}, "seconds", "decision"}; a stage found up to date has "ran": False and
+    "worker": None (no task ran it)."""
     logger = get_run_logger()
     root = str(Path(root).resolve())
     params = study_params(root)
     cfg = params.orchestration
     graph = stage_graph(root)
+    unknown = sorted(set(force or ()) - set(graph.order))
+    if unknown:
+        raise StudyFailed(f"force: {', '.join(unknown)} is not a stage of {root}/dvc.yaml; its stages: "
+                          f"{', '.join(graph.order)}")
     stage_task = repro_stage.with_options(retries=cfg.retries,
                                           retry_delay_seconds=exponential_backoff(cfg.retry_delay_s))
     for group, members in graph.independent_groups().items():
         logger.info("%s: %d members fan out on the task runner", group, len(members))
     limit = stages_at_once(cfg, FlowRunContext.get().task_runner)
     depth, position = graph.depth(), {s: i for i, s in enumerate(graph.order)}
-    waiting = sorted(graph.order, key=lambda s: (-depth[s], "@" in s, position[s]))
-    running: dict = {}  # future -> stage
-    results, failures, not_run = {}, [], []
     start = time.perf_counter()
+    # One `dvc status` instead of a no-op `dvc repro` per up-to-date stage (about 2 s each): what it
+    # finds stale or `force` names runs, and so does everything downstream of those.
+    to_run = stale_stages(root) | set(force or ())
+    to_run |= {below for stage in to_run for below in graph.downstream_of(stage)}
+    results = {s: {"stage": s, "ran": False, "seconds": 0.0, "worker": None}
+               for s in graph.order if s not in to_run}
+    waiting = sorted(to_run, key=lambda s: (-depth[s], "@" in s, position[s]))
+    running: dict = {}  # future -> stage
+    failures, not_run = [], []
     while waiting or running:
         for stage in [s for s in waiting if all(u in results for u in graph.upstream[s])]:
             if limit is not None and len(running) >= limit:

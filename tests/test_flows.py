@@ -102,6 +102,29 @@ def test_independent_stages_run_at_once_and_the_rest_in_dag_order(tmp_path, pref
     assert "up to date" in dvc("status", cwd=root).stdout or dvc("status", cwd=root).stdout.strip() == ""
 
 
+def test_an_up_to_date_stage_gets_no_task_and_a_stale_one_reruns_with_everything_below_it(tmp_path,
+                                                                                          prefect_harness):
+    root = tiny_repo(tmp_path, MATRIX_STAGES, {"max_workers": 4})
+    cfg = load_params(root / "params.yaml").orchestration
+
+    def flow(**kw) -> dict:
+        return study.with_options(task_runner=task_runner(cfg, "threads"))(root=str(root), record=False,
+                                                                         **kw)["stages"]
+
+    flow()
+    assert all(r == {"stage": s, "ran": False, "seconds": 0.0, "worker": None} for s, r in flow().items())
+    # A new prepare command: `dvc status` lists only prepare, but everything below it reads its output.
+    prepare = MATRIX_STAGES["prepare"]["cmd"].replace("'w')", "'w').write('2')")
+    stages = {**MATRIX_STAGES, "prepare": {**MATRIX_STAGES["prepare"], "cmd": prepare}}
+    (root / "dvc.yaml").write_text(yaml.safe_dump({"stages": stages}, sort_keys=False))
+    assert all(r["ran"] for r in flow().values())
+    forced = flow(force=["member@a-0"])  # a new span file, so collect's input changes too
+    assert [s for s, r in forced.items() if r["ran"]] == ["member@a-0", "collect"]
+    assert all(r["worker"] is None for s, r in forced.items() if s not in ("member@a-0", "collect"))
+    with pytest.raises(StudyFailed, match="force: member@c-0 is not a stage of .*member@a-0"):
+        flow(force=["member@c-0"])
+
+
 CHAIN_STAGES = {  # prepare -> (two members, and a chain of three) -> collect
     "prepare": MATRIX_STAGES["prepare"],
     "member": {"matrix": {"draw": [0, 1]}, "cmd": sleeper("m-${item.draw}", 6.0),
