@@ -118,15 +118,6 @@ def test_the_score_stage_simulates_every_eval_seed_of_every_method(study):
     assert "## Table III: Truck-PDMS" in report and (root / "data/report/footprints.png").is_file()
 
 
-def test_the_worker_count_does_not_change_the_numbers(study, tmp_path, monkeypatch, mlflow_store):
-    root, _ = study
-    copy_workspace(root, tmp_path)
-    set_params(tmp_path, eval={"workers": 1})
-    run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
-    one = json.loads((tmp_path / "data/eval/metrics.json").read_text())["methods"]
-    assert one == json.loads((root / "data/eval/metrics.json").read_text())["methods"]
-
-
 def test_a_short_test_scenario_is_reported_and_left_out(study, tmp_path, monkeypatch, mlflow_store):
     root, _ = study
     copy_workspace(root, tmp_path)
@@ -146,10 +137,12 @@ def test_a_short_test_scenario_is_reported_and_left_out(study, tmp_path, monkeyp
     )
 
 
-def test_each_model_run_carries_its_test_scores_and_a_rerun_updates_them(smoke_study, tmp_path, monkeypatch):
+def test_each_model_run_carries_its_test_scores_and_a_rerun_on_one_worker_updates_them_alike(
+        smoke_study, tmp_path, monkeypatch):
     """The study's eval logged every method's test scores on that model's own run (CTRV and the blind
-    variant on eval-only runs); eval re-run in a copy of the study, on the copy's store, updates those
-    same runs instead of making new ones."""
+    variant on eval-only runs); eval re-run in a copy of the study, on the copy's store and on one
+    worker process instead of the study's two, gives the same numbers and updates those same runs
+    instead of making new ones."""
     root = smoke_study.copy(tmp_path / "repo")
     client = MlflowClient(tracking_uri=study_store(root))
     experiment = client.get_experiment_by_name(SMOKE_EXPERIMENT).experiment_id
@@ -178,7 +171,10 @@ def test_each_model_run_carries_its_test_scores_and_a_rerun_updates_them(smoke_s
     monkeypatch.setenv("MLFLOW_TRACKING_URI", study_store(root))
     monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", SMOKE_EXPERIMENT)
     monkeypatch.setattr(sys, "argv", ["eval"])
+    set_params(root, eval={"workers": 1})
     stages.eval.main()
+    # The worker count does not change the numbers.
+    assert json.loads((root / "data/eval/metrics.json").read_text())["methods"] == methods
     assert model_runs() == before  # no new run: the same runs, updated
     for name, values in history(before).items():
         assert values[:-1] == first[name] and len(values) == len(first[name]) + 1, name
