@@ -169,7 +169,9 @@ def test_the_synth_and_embed_shards_are_matrix_members_over_the_shards_param():
     groups = graph.independent_groups()
     for name in ("synth", "embed"):
         assert groups[name] == tuple(f"{name}@{k}" for k in shards)
-        assert groups[name] in graph.steps()  # the members fan out together
+        # independent of each other, with the same inputs: the flow starts them together
+        assert len({graph.upstream[m] for m in groups[name]}) == 1
+        assert not set(graph.upstream[groups[name][0]]) & set(groups[name])
     for stage in ("synth_report", "ingest", "score"):
         assert set(groups["synth"]) <= set(graph.upstream[stage]), stage
     for stage in ("base", "sft", "fvs", "eval", *groups["sweep"]):
