@@ -5,6 +5,7 @@ profile: default
 shards:                  # synth and embed run one DVC matrix member per shard (0..n-1; docs/cluster.md);
   - 0                    # a scenario's shard is crc32(scenario_id) mod n. Base only: dvc.yaml builds
   - 1                    # the matrices from it, so no profile may change it
+  - 2
 
 compute:                 # where torch runs: embed, base, sft, fvs, sweep and eval read this section
   device: auto           # auto | cpu | cuda | cuda:N; auto = the GPU when torch sees one, else the CPU
@@ -273,6 +274,7 @@ profiles:                # every profile lists every section ({} = no override):
       budgets:           # a subset of the base budgets (dvc.yaml's sweep matrix); 100 and 200 are skipped
         - 2
         - 10
+      draws: 2           # of the base 3 (draw 2 skipped): an interval over draws, 8 trained members
     embed: {}
     expert:
       d_model: 64

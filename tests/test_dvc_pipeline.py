@@ -28,7 +28,7 @@ def smoke_repo(smoke_study):
     return smoke_study.root
 
 
-SHARDS = ("synth@0", "synth@1", "synth_report", "embed@0", "embed@1")  # params.yaml's 2 shards
+SHARDS = ("synth@0", "synth@1", "synth@2", "synth_report", "embed@0", "embed@1", "embed@2")  # 3 shards
 STAGES = (*SHARDS, "ingest", "split", "base", "sft", "fvs", "eval", "score", "report")
 SWEEP = [f"sweep@{s}-{b}-{d}" for s in ("targeted", "general") for b in (2, 10, 100, 200) for d in range(3)]
 

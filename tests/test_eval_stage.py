@@ -62,8 +62,8 @@ def run_stage(root, monkeypatch, mlflow_store, main, argv=("stage",)):
 
 @pytest.fixture(scope="module")
 def study(smoke_workspace):
-    """The smoke study: its eval, its 24 sweep members (those of budgets 100 and 200 skipped: not in the
-    smoke profile) its score and its report, with the flow's log of each stage."""
+    """The smoke study: its eval, its 24 sweep members (those of budgets 100 and 200 and of draw 2 skipped:
+    not in the smoke profile) its score and its report, with the flow's log of each stage."""
     root = smoke_workspace
     log_dir = load_params(root / "params.yaml").orchestration.log_dir
     logs = {stage: log_path(root, log_dir, stage).read_text() for stage in ("eval", "score", "report")}
@@ -198,8 +198,8 @@ def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study):
     p = load_params(root / "params.yaml")
     runs, _ = study_runs(root, "sweep")
     parents, client = study_runs(root, "sweep-parent")
-    trained = len(p.split.sources) * len(p.split.budgets) * p.split.draws  # smoke: budgets 2 and 10
-    assert len(parents) == 1 and len(runs) == trained == 12
+    trained = len(p.split.sources) * len(p.split.budgets) * p.split.draws
+    assert len(parents) == 1 and len(runs) == trained == 8  # 2 sources x 2 budgets x 2 draws
     assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {parents[0].info.run_id}
     for r in runs:
         assert "test/k1/ade_6.4s/mean" in r.data.metrics and r.data.tags["sweep.budget"] in ("2", "10")
@@ -211,6 +211,8 @@ def test_sweep_members_are_mlflow_runs_nested_under_one_parent(study):
         "not in split.budgets" in skipped["skipped"]
         and not (root / "data/sweep/general-100-1/model.safetensors").exists()
     )
+    draw = json.loads((root / "data/sweep/targeted-2-2/metrics.json").read_text())["skipped"]
+    assert f"draw 2 is outside split.draws = {p.split.draws} of profile smoke" == draw
 
 
 def test_a_sweep_member_scores_the_same_test_windows_and_noise_as_eval(study):

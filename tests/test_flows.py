@@ -230,7 +230,7 @@ def test_the_flow_runs_every_stage_and_fans_out_on_dask(smoke_study):
     # The matrix groups fanned out: the members of each (the synth and embed shards, the sweep) ran on
     # both worker processes of the LocalCluster.
     groups = graph.independent_groups()
-    assert len(groups["synth"]) == len(groups["embed"]) == 2
+    assert len(groups["synth"]) == len(groups["embed"]) == 3  # params.yaml's shards
     for name in ("synth", "embed", "sweep"):
         assert len({smoke_study.result["stages"][m]["worker"] for m in groups[name]}) == 2, name
     print(f"smoke: study flow on 2 Dask workers {smoke_study.seconds:.1f} s")

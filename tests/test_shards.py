@@ -1,8 +1,8 @@
-"""Sharding does not change the data. The smoke profile's synth -> ingest -> embed, each run by a real
-`dvc repro` in its own copy of the repository (tests/pipeline_helpers.repo_copy) with params.yaml's
-`shards` set to 1 and to 3 shards, gives byte-identical logs per scenario, byte-identical window
-tables and image stores, the same world validation, and bit-identical context tokens for the same
-window set."""
+"""Sharding does not change the data. The smoke study (tests/conftest.py: the study flow on a 2-worker
+Dask LocalCluster, with params.yaml's 3 shards) against the smoke profile's synth -> ingest -> embed run
+by a real `dvc repro` in a copy of the repository (tests/pipeline_helpers.repo_copy) with `shards` set
+to 1 shard: byte-identical logs per scenario, byte-identical window tables and image stores, the same
+world validation, and bit-identical context tokens for the same window set."""
 
 from __future__ import annotations
 
@@ -23,21 +23,18 @@ CORPORA = ("car", "targeted", "general", "test")
 
 
 @pytest.fixture(scope="module")
-def sharded(tmp_path_factory) -> dict[int, Path]:
-    roots = {}
-    for n in (1, 3):
-        root = repo_copy(tmp_path_factory.mktemp(f"shards-{n}") / "repo")
-        raw = yaml.safe_load((root / "params.yaml").read_text())
-        raw["shards"] = list(range(n))
-        (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
-        start = time.perf_counter()
-        out = dvc("repro", "embed", "synth_report", cwd=root).stdout
-        assert all(f"Running stage 'embed@{k}'" in out and f"Running stage 'synth@{k}'" in out
-                   for k in range(n)), out
-        print(f"shards: {n} shard(s), synth + synth_report + ingest + embed by dvc repro "
-              f"{time.perf_counter() - start:.1f} s")
-        roots[n] = root
-    return roots
+def sharded(tmp_path_factory, smoke_study) -> dict[int, Path]:
+    assert yaml.safe_load((smoke_study.root / "params.yaml").read_text())["shards"] == [0, 1, 2]
+    root = repo_copy(tmp_path_factory.mktemp("shards-1") / "repo")
+    raw = yaml.safe_load((root / "params.yaml").read_text())
+    raw["shards"] = [0]
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    start = time.perf_counter()
+    out = dvc("repro", "embed", "synth_report", cwd=root).stdout
+    assert "Running stage 'embed@0'" in out and "Running stage 'synth@0'" in out, out
+    print(f"shards: 1 shard, synth + synth_report + ingest + embed by dvc repro "
+          f"{time.perf_counter() - start:.1f} s")
+    return {1: root, 3: smoke_study.root}
 
 
 def test_each_scenarios_log_is_the_same_bytes_whichever_shard_wrote_it(sharded):
