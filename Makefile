@@ -37,7 +37,8 @@ study: $(STAMP)
 results: $(STAMP)  # docs/results.md from data/report/ (refused when the report is out of date)
 	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.results
 
-TEST_WORKERS ?= 2  # pytest-xdist workers; the groups and the order are in tests/conftest.py
+# pytest-xdist workers; which tests share a worker, and in what order, is in tests/conftest.py
+TEST_WORKERS ?= 2
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder

@@ -115,5 +115,7 @@ def test_the_smoke_study_records_the_device_each_stage_ran_on(smoke_workspace):
     assert len(models) >= 9 and {read(m)["device"] for m in models} == {expected}
     members = [read(m) for m in (root / "data/sweep").glob("*/metrics.json")]
     trained = [m for m in members if "skipped" not in m]
-    assert len(trained) == 12 and {m["device"] for m in trained} == {expected}
+    split = load_params(root / "params.yaml").split
+    assert len(trained) == len(split.sources) * len(split.budgets) * split.draws
+    assert {m["device"] for m in trained} == {expected}
     assert read(root / "data/eval/metrics.json")["protocol"]["device"] == expected

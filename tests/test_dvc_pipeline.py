@@ -12,6 +12,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from truckvla.config import load_params
 from truckvla.splits import check_disjoint
 
 
@@ -28,7 +29,10 @@ def smoke_repo(smoke_study):
     return smoke_study.root
 
 
-SHARDS = ("synth@0", "synth@1", "synth@2", "synth_report", "embed@0", "embed@1", "embed@2")  # 3 shards
+SHARD_IDS = load_params(Path(__file__).resolve().parents[1] / "params.yaml").shards
+SYNTH = {f"synth@{k}" for k in SHARD_IDS}
+EMBED = {f"embed@{k}" for k in SHARD_IDS}
+SHARDS = (*sorted(SYNTH), "synth_report", *sorted(EMBED))
 STAGES = (*SHARDS, "ingest", "split", "base", "sft", "fvs", "eval", "score", "report")
 SWEEP = [f"sweep@{s}-{b}-{d}" for s in ("targeted", "general") for b in (2, 10, 100, 200) for d in range(3)]
 
@@ -52,9 +56,12 @@ def test_repro_runs_every_stage_and_all_24_sweep_members(smoke_repo):
         assert f"  {stage}:" in lock, stage
     members = {m: json.loads((smoke_repo / "data/sweep" / m[6:] / "metrics.json").read_text()) for m in SWEEP}
     trained = {m for m, v in members.items() if "skipped" not in v}
-    # smoke sweeps budgets 2 and 10 (a subset of the matrix); the other members say why they did not train
-    assert trained == {m for m in SWEEP if m.split("-")[1] in ("2", "10")}
-    assert all("not in split.budgets" in members[m]["skipped"] for m in set(SWEEP) - trained)
+    # smoke sweeps budgets 2 and 10 and draws 0 and 1 (a subset of the matrix); the other members say why
+    # they did not train
+    assert trained == {m for m in SWEEP if m.split("-")[1] in ("2", "10") and m.split("-")[2] in ("0", "1")}
+    for m in set(SWEEP) - trained:
+        reason = members[m]["skipped"]
+        assert "not in split.budgets" in reason or "outside split.draws" in reason, m
     for m in trained:
         assert (smoke_repo / "data/sweep" / m[6:] / "model.safetensors").is_file()
         assert members[m]["test"]["ade@6.4s"]["std"] >= 0
@@ -75,11 +82,11 @@ def test_a_second_repro_skips_every_stage(smoke_repo):
 ALL_TRAINED = {"base", "sft", "fvs", "eval", *SWEEP}
 # (a key of the active profile's override, a new value, exactly the stages that read it and so go stale)
 PROFILE_EDITS = [
-    ("profiles.smoke.synth.duration_s", 11.0, {"synth@0", "synth@1"}),
-    ("profiles.smoke.compute.amp", True, {"embed@0", "embed@1", *ALL_TRAINED}),  # every stage running a model
+    ("profiles.smoke.synth.duration_s", 11.0, SYNTH),
+    ("profiles.smoke.compute.amp", True, {*EMBED, *ALL_TRAINED}),  # every stage running a model
     ("profiles.smoke.ingest.strict", True, {"ingest", "score"}),  # score reads ingest.topics
     ("profiles.smoke.split.val_fraction", 0.3, {"split", *SWEEP}),
-    ("profiles.smoke.embed.batch_windows", 8, {"embed@0", "embed@1"}),
+    ("profiles.smoke.embed.batch_windows", 8, EMBED),
     ("profiles.smoke.expert.n_heads", 2, ALL_TRAINED),
     ("profiles.smoke.base.train.lr", 2.0e-3, {"base"}),
     ("profiles.smoke.sft.train.lr", 1.0e-4, {"sft", *SWEEP}),

@@ -250,10 +250,11 @@ def test_missing_cache_and_missing_windows_name_the_stage_to_run(tmp_path, monke
     params["profile"] = "smoke"
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     monkeypatch.chdir(tmp_path)  # what `python -m stages.embed 0` does in a checkout without data/windows
-    monkeypatch.setattr("sys.argv", ["stages/embed.py", "2"])
+    n = len(params["shards"])
+    monkeypatch.setattr("sys.argv", ["stages/embed.py", str(n)])
     with pytest.raises(SystemExit):
         run(stage_main)
-    assert "a shard of params.yaml's shards 0..1 (got 2)" in capsys.readouterr().err
+    assert f"a shard of params.yaml's shards 0..{n - 1} (got {n})" in capsys.readouterr().err
     monkeypatch.setattr("sys.argv", ["stages/embed.py", "0"])
     with pytest.raises(SystemExit) as exit_info:
         run(stage_main)
