@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
+from host import one_thread_matmul_gflops  # bench/host.py: the script's own directory is on sys.path
 
 from truckvla.config import load_params
 from truckvla.logs.files import log_files
@@ -31,17 +31,6 @@ from truckvla.world.scenarios import scenario_specs
 from truckvla.world.simulate import simulate
 
 BUDGET_S = 0.05  # per rollout (tracking + scoring)
-
-
-def matmul_gflops() -> float:
-    torch.set_num_threads(1)
-    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
-    for _ in range(3):
-        a @ b
-    start, n = time.perf_counter(), 20
-    for _ in range(n):
-        a @ b
-    return 2 * 1024**3 * n / (time.perf_counter() - start) / 1e9
 
 
 def test_logs(n: int) -> list[Path]:
@@ -64,7 +53,7 @@ def main() -> None:
     n_plans = int(sys.argv[2]) if len(sys.argv) > 2 else 10
     p = load_params()
     cfg = p.score
-    print(f"host: 1-thread fp32 matmul {matmul_gflops():.1f} GFLOP/s (a shared machine reads low)")
+    print(f"host: 1-thread fp32 matmul {one_thread_matmul_gflops():.1f} GFLOP/s (a shared machine reads low)")
     t_load = t_track = t_score = 0.0
     windows = rollouts = 0
     for path in test_logs(n_logs):

@@ -20,8 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
 import yaml
+from host import one_thread_matmul_gflops  # bench/host.py: the script's own directory is on sys.path
 
 from pipeline.dvc import repro
 from truckvla.config import load_params
@@ -29,17 +29,6 @@ from truckvla.config import load_params
 REPO = Path(__file__).resolve().parents[1]
 FAMILIES = {"car": ("construction", "accident", "general"), "targeted": ("accident", "construction"),
             "general": ("general",), "test": ("accident", "construction")}
-
-
-def matmul_gflops() -> float:
-    torch.set_num_threads(1)
-    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
-    for _ in range(3):
-        a @ b
-    start, n = time.perf_counter(), 20
-    for _ in range(n):
-        a @ b
-    return 2 * 1024**3 * n / (time.perf_counter() - start) / 1e9
 
 
 def checkout(root: Path, shards: int, scenarios: dict[str, int]) -> None:
@@ -79,7 +68,7 @@ def main() -> None:
     scenarios = {k: int(v) for k, v in (kv.split("=") for kv in args.scenarios.split(","))}
     from distributed import Client, LocalCluster
 
-    print(f"host: 1-thread fp32 matmul {matmul_gflops():.1f} GFLOP/s (a shared machine reads low)")
+    print(f"host: 1-thread fp32 matmul {one_thread_matmul_gflops():.1f} GFLOP/s (a shared machine reads low)")
     with tempfile.TemporaryDirectory() as tmp, \
             LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
                          dashboard_address=None) as cluster, Client(cluster) as client:

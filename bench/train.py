@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import torch
+from host import matmul_gflops  # bench/host.py: the script's own directory is on sys.path
 
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import ExpertConfig, load_params
@@ -36,20 +37,6 @@ from truckvla.expert import ActionExpert
 from truckvla.training import TensorContexts, train_expert, validate
 
 TARGET_SHARE = 0.40
-
-
-def matmul_rate(size: int, seconds: float = 0.4, device: torch.device | str = "cpu") -> float:
-    """fp32 GEMM GFLOP/s of one square size."""
-    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
-    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
-    a @ b
-    sync()
-    reps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        a @ b
-        reps += 1
-    sync()
-    return 2 * size**3 * reps / (time.perf_counter() - start) / 1e9
 
 
 def synthetic(n: int, n_tokens: int, dim: int, seed: int = 0):
@@ -131,7 +118,7 @@ def main() -> None:
     peak = 0.0
     seconds_per_step(configs[0], train_cfg, windows, contexts, 3, device, args.amp)  # warm-up
     for _ in range(args.rounds):
-        peak = max([peak] + [matmul_rate(s, device=device) for s in (512, 1024, 2048)])
+        peak = max([peak] + [matmul_gflops(s, device=device) for s in (512, 1024, 2048)])
         for i, cfg in enumerate(configs):
             best[i] = min(best[i], seconds_per_step(cfg, train_cfg, windows, contexts, args.steps, device,
                                                     args.amp))

@@ -1,0 +1,32 @@
+"""The host's speed, which every bench prints beside its times so that figures from different (or
+shared) machines compare: the fp32 matmul rate."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+
+def matmul_gflops(size: int = 1024, seconds: float = 0.4, device: torch.device | str = "cpu") -> float:
+    """fp32 GEMM GFLOP/s of one square size, at the current torch thread count."""
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+    a @ b
+    sync()
+    reps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        reps += 1
+    sync()
+    return 2 * size**3 * reps / (time.perf_counter() - start) / 1e9
+
+
+def one_thread_matmul_gflops() -> float:
+    """The figure the docs quote beside every time: 1-thread fp32 matmul of 1024³ on the CPU."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return matmul_gflops(1024)
+    finally:
+        torch.set_num_threads(threads)
