@@ -308,6 +308,7 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/eval.py
+      - stages/models.py
       - stages/runs.py
       - stages/scores.py
       - stages/tracking.py
@@ -363,6 +364,7 @@ stages:
       - stages/__init__.py
       - stages/catalog.py
       - stages/common.py
+      - stages/log_topics.py
       - stages/score.py
       - stages/score_figure.py
       - truckvla/__init__.py
@@ -386,6 +388,71 @@ stages:
       - data/score/footprints.png
     metrics:
       - data/score/metrics.json
+
+  closed_loop:             # every method drives the test scenarios in the world, the traffic reacting (README "Closed loop")
+    cmd: python -m stages.closed_loop
+    deps:
+      - stages/__init__.py
+      - stages/catalog.py
+      - stages/closed_loop.py
+      - stages/common.py
+      - stages/log_topics.py
+      - stages/models.py
+      - stages/runs.py
+      - stages/scores.py
+      - stages/tracking.py
+      - stages/windows.py
+      - truckvla/__init__.py
+      - truckvla/actions.py
+      - truckvla/backbones
+      - truckvla/baselines.py
+      - truckvla/cache.py
+      - truckvla/closed_loop.py
+      - truckvla/config.py
+      - truckvla/datasets.py
+      - truckvla/device.py
+      - truckvla/evaluation.py
+      - truckvla/expert.py
+      - truckvla/flow.py
+      - truckvla/logs
+      - truckvla/metrics.py
+      - truckvla/scoring
+      - truckvla/steering.py
+      - truckvla/training.py
+      - truckvla/world
+      - data/models/base
+      - data/models/sft-targeted
+      - data/models/sft-general
+      - data/models/sft-general-targeted
+      - data/models/sft-targeted-history-only
+      - data/models/far-mlp
+      - data/models/far-transformer
+      - data/models/fvs-mlp
+      - data/models/fvs-transformer
+      - ${ingest.sources.test}    # the test logs: their scenarios' specs, scenes and camera rig
+    params:
+      - profile
+      - ingest.topics           # how the logs are read, as ingest reads them
+      - ingest.scenario_table
+      - ingest.window           # the windows are cut as ingest cuts them
+      - profiles.${profile}.ingest
+      - synth.image_width       # the rig the test logs were rendered with
+      - synth.image_height
+      - synth.jpeg_quality
+      - profiles.${profile}.synth
+      - embed                   # the frozen backbone, run online
+      - profiles.${profile}.embed
+      - eval.seeds              # the noise seeds are the first closed_loop.seeds of these
+      - profiles.${profile}.eval
+      - score                   # the tracker and the Truck-PDMS limits
+      - profiles.${profile}.score
+      - closed_loop
+      - profiles.${profile}.closed_loop
+    outs:
+      - data/closed_loop/per_scenario.parquet
+      - data/closed_loop/drives
+    metrics:
+      - data/closed_loop/metrics.json
 
   report:
     cmd: python -m stages.report

@@ -215,6 +215,12 @@ score:                   # Truck-PDMS of every evaluated rollout in its test sce
     accel_max: 3.0       # should do fails comfort, the tracker does not hide it
   figure_windows: 3      # test windows in data/report/footprints.png
 
+closed_loop:             # every method drives the test scenarios in the world, the traffic reacting (README)
+  replan_hz: 2.0         # replanning ticks per second; the score stage's tracker follows each plan until the next
+  seeds: 1               # noise seeds: the first n of eval.seeds (one noise draw per tick, shared by the methods)
+  scenarios_per_family: 0  # test scenarios driven per family, the first by id; 0 = every one
+  workers: 0             # processes of one torch thread each (the numbers do not depend on it); 0 = one per core
+
 report:                  # data/report/: tables, the data-sweep figure, consistency, the claims table
   qualitative_windows: 4 # test windows drawn in the qualitative figure
   paper:                 # the paper's headline numbers, % reductions from its Table I (reference values)
@@ -309,6 +315,8 @@ profiles:                # every profile lists every section ({} = no override):
       windows_per_scenario: 3
       seeds: [0, 1, 2]   # enough for a std; every eval run of the suite is 40 % cheaper than with 5
     score: {}
+    closed_loop:
+      scenarios_per_family: 1  # 2 of the 4 smoke test scenarios
     report: {}
     orchestration: {}
   default:
@@ -323,6 +331,7 @@ profiles:                # every profile lists every section ({} = no override):
     fvs: {}
     eval: {}
     score: {}
+    closed_loop: {}
     report: {}
     orchestration: {}
   paper:                 # the paper's scenario counts (needs a large machine)
@@ -343,5 +352,6 @@ profiles:                # every profile lists every section ({} = no override):
     fvs: {}
     eval: {}
     score: {}
+    closed_loop: {}
     report: {}
     orchestration: {}

@@ -34,15 +34,15 @@ import torch
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from stages.catalog import CATALOG, CTRV, STEERED_BASE, of_kind
+from stages.catalog import CATALOG, CTRV
 from stages.common import StageError, params, run, workers, write_json
-from stages.runs import load_inputs, load_trained_expert, peak_rss_mb, split_windows
+from stages.models import load_methods
+from stages.runs import load_inputs, peak_rss_mb, split_windows
 from stages.scores import log_test_scores
 from stages.tracking import Tracker, git_commit
 from truckvla.config import Params
 from truckvla.device import describe, torch_device
 from truckvla.evaluation import (
-    ExpertMethods,
     balanced_windows,
     candidate_noise,
     ctrv_trajectories,
@@ -51,50 +51,11 @@ from truckvla.evaluation import (
     seed_means,
     window_table,
 )
-from truckvla.expert import CheckpointError
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
-from truckvla.steering import load_steering
 from truckvla.training import torch_threads
 
 OUT = Path("data/eval")
 METHODS = tuple(m.name for m in CATALOG)  # report order
-EXPERTS = of_kind("expert")
-STEERING = of_kind("far", "fvs")
-
-
-def load_methods(context_dim: int) -> tuple[list[ExpertMethods], dict[str, dict]]:
-    """Every learned method grouped by the frozen expert whose rollout it uses, each built from its own
-    checkpoint with the inference settings saved in its config.json; and those settings per model.
-    StageError naming the stage that makes a missing, unfit or inconsistent model."""
-    experts, settings = {}, {}
-    for m in EXPERTS:
-        experts[m.name], settings[m.name] = load_trained_expert(m.directory, context_dim, m.hint)
-    steering = {}
-    for m in STEERING:
-        try:
-            steering[m.name], config = load_steering(m.directory, stage_hint=m.hint)
-        except CheckpointError as e:
-            raise StageError(str(e)) from None
-        if "inference" not in config:
-            raise StageError(f"{m.directory}/config.json has no 'inference' settings (written before they "
-                             f"were saved with each model): re-run {m.hint}")
-        settings[m.name] = config["inference"]
-        base = settings[m.init]["sample_steps"]
-        if settings[m.name]["sample_steps"] != base:
-            raise StageError(f"{m.directory} was trained on {settings[m.name]['sample_steps']} sampler "
-                             f"steps of {m.init}, whose checkpoint samples {base}: re-run {m.hint}")
-    groups = [ExpertMethods(experts[m.name], plain=m.name, blind=m.blind)
-              for m in EXPERTS if m != STEERED_BASE]
-    groups.append(
-        ExpertMethods(
-            experts[STEERED_BASE.name],
-            plain=STEERED_BASE.name,
-            residuals={m.name: steering[m.name] for m in STEERING if m.kind == "far"},
-            steered={m.name: steering[m.name] for m in STEERING if m.kind == "fvs"},
-            alphas={m.name: settings[m.name]["alpha"] for m in STEERING if m.kind == "fvs"},
-        )
-    )
-    return groups, settings
 
 
 def params_differences(p: Params, settings: dict[str, dict]) -> list[dict]:

@@ -32,12 +32,12 @@ from tqdm import tqdm
 
 from stages.catalog import BASE, CATALOG, FAR_MLP, FAR_TRANSFORMER, FVS_MLP, FVS_TRANSFORMER, SFT_TARGETED
 from stages.common import StageError, params, run, write_json
+from stages.log_topics import topic_map
 from stages.score_figure import draw_footprints
 from truckvla.logs.errors import LogError
 from truckvla.logs.files import log_files
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.scene import SceneMissing
-from truckvla.logs.topics import TopicMap
 from truckvla.scoring.planning_score import MEASURES, SUBSCORES
 from truckvla.scoring.summary import method_summary, paired_difference, rank_correlation
 from truckvla.scoring.windows import LOGGED, load_log, score_window
@@ -161,15 +161,6 @@ def main() -> None:
         pdms = cells["all"]["pdms"]
         spread = f" +- {pdms['std']:.3f}" if pdms["std"] is not None else ""
         print(f"{method:26s} Truck-PDMS {pdms['mean']:.3f}{spread}")
-
-
-def topic_map(p) -> TopicMap:
-    """The logs' topics as ingest reads them (ingest.topics), with the scene on its default topic."""
-    t = p.ingest.topics
-    try:
-        return TopicMap(cameras=dict(t.cameras), pose=t.pose, metadata=t.metadata)
-    except ValueError as e:
-        raise StageError(f"ingest.topics.{e}") from None
 
 
 def summarize(rows, unscorable, seeds, seeds_note, n_test_windows, wall) -> dict:

@@ -457,6 +457,30 @@ class ScoreConfig:
 
 
 @dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Stage `closed_loop`: every method drives the test scenarios in the world (truckvla.closed_loop)."""
+
+    replan_hz: float  # replanning ticks per second; the tracker follows each plan until the next tick
+    seeds: int  # noise seeds: the first n of eval.seeds, one noise draw per tick and seed
+    scenarios_per_family: int  # test scenarios driven per family (the first by id); 0 = every one
+    workers: int  # processes of one torch thread each (the numbers do not depend on it); 0 = one per core
+
+    def __post_init__(self):
+        _positive("replan_hz", self.replan_hz)
+        steps = 10.0 / self.replan_hz  # log-rate steps per plan
+        if abs(steps - round(steps)) > 1e-9 or not 1 <= round(steps) <= 64:
+            raise ValueError(f"replan_hz: must be 10 / n Hz for a whole number n of 0.1 s steps in 1..64 "
+                             f"(a plan is 6.4 s), e.g. 2.0 or 1.0; got {self.replan_hz}")
+        _positive("seeds", self.seeds)
+        _non_negative("scenarios_per_family", self.scenarios_per_family)
+        _non_negative("workers", self.workers)
+
+    @property
+    def steps_per_plan(self) -> int:
+        return round(10.0 / self.replan_hz)
+
+
+@dataclass(frozen=True)
 class PaperClaims:
     """The paper's headline numbers the report compares this run with (reference values, not results);
     every one is a % reduction of the second method's error by the first."""
@@ -577,6 +601,7 @@ class Params:
     fvs: FVSConfig
     eval: EvalConfig
     score: ScoreConfig
+    closed_loop: ClosedLoopConfig
     report: ReportConfig
     orchestration: OrchestrationConfig
 
@@ -584,6 +609,9 @@ class Params:
         if list(self.shards) != list(range(len(self.shards))) or not self.shards:
             raise ValueError(f"shards: must list 0, 1, ..., n-1 for n shards (e.g. [0, 1, 2]), got "
                              f"{list(self.shards)}")
+        if self.closed_loop.seeds > len(self.eval.seeds):
+            raise ValueError(f"closed_loop.seeds: {self.closed_loop.seeds} seeds, but eval.seeds has only "
+                             f"{len(self.eval.seeds)}: the closed loop draws its noise seeds from eval.seeds")
 
 
 # Top-level keys that are not sections: dvc.yaml builds the synth and embed matrices from the base

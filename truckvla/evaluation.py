@@ -109,6 +109,18 @@ class ExpertMethods:
     def names(self) -> list[str]:
         return [n for n in (self.plain,) if n] + list(self.residuals) + list(self.steered)
 
+    def split(self) -> dict[str, ExpertMethods]:
+        """{method: a group of that method alone} on the same modules (the closed loop drives each
+        method from its own state, so they no longer share a rollout)."""
+        out = {self.plain: ExpertMethods(self.expert, plain=self.plain, blind=self.blind, amp=self.amp)
+               } if self.plain else {}
+        for name, far in self.residuals.items():
+            out[name] = ExpertMethods(self.expert, residuals={name: far}, blind=self.blind, amp=self.amp)
+        for name, fvs in self.steered.items():
+            out[name] = ExpertMethods(self.expert, steered={name: fvs}, alphas={name: self.alphas[name]},
+                                      blind=self.blind, amp=self.amp)
+        return out
+
     def _rollouts(self, memory: ContextMemory, noise: Tensor) -> dict[str, Tensor]:
         out = {}
         if self.plain or self.residuals:

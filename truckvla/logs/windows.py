@@ -102,11 +102,11 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
             rejections.append(Rejection(file, f"pose topic has a {gap:.2f} s gap (max_gap_s "
                                         f"{spec.max_gap_s})", window_id))
             continue
-        image_ids, problem = _camera_frames(log, t0, spec, scenario_id, topics, decodable)
+        image_ids, problem = camera_frames(log, t0, spec, scenario_id, topics, decodable)
         if problem:
             rejections.append(Rejection(file, problem, window_id))
             continue
-        poses = to_frame(interpolate_poses(log.pose_t, log.pose, t0 + offsets), _pose_at(log, t0))
+        poses = window_poses(log, t0, spec)
         rows.append(window_row(window_id, corpus, meta, file, t0, poses, spec, image_ids))
         for image_id in image_ids:
             camera, index = image_id.split("/")[-2:]
@@ -115,12 +115,17 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
     return LogWindows(rows, images, rejections, scenario_id, image_format)
 
 
-def _pose_at(log, t0: float) -> np.ndarray:
-    return interpolate_poses(log.pose_t, log.pose, np.array([t0]))[0]
+def window_poses(log, t0: float, spec: WindowConfig, future: bool = True) -> np.ndarray:
+    """The window's history (and future) poses on the 0.1 s grid in the t0 frame: (16 [+ 64], 3).
+    The closed loop (truckvla.closed_loop) cuts its windows from a simulated drive with this too."""
+    offsets = np.arange(-(spec.history - 1), (spec.future if future else 0) + 1) * POSE_DT
+    origin = interpolate_poses(log.pose_t, log.pose, np.array([t0]))[0]
+    return to_frame(interpolate_poses(log.pose_t, log.pose, t0 + offsets), origin)
 
 
-def _camera_frames(log, t0, spec, scenario_id, topics, decodable) -> tuple[list[str], str | None]:
-    """Image ids of the window's frames (camera-major), or the reason there are none."""
+def camera_frames(log, t0, spec, scenario_id, topics, decodable) -> tuple[list[str], str | None]:
+    """Image ids "<scenario>/<camera>/<frame index>" of the window's frames (camera-major), or the
+    reason there are none. `decodable` caches, per image id, whether its bytes decode."""
     image_ids: list[str] = []
     for camera in CAMERAS:
         stamps = log.camera_t[camera]

@@ -80,48 +80,77 @@ def local_to_world(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return out
 
 
-def track(plan: np.ndarray, init: InitialState, cfg: TrackerConfig, geom: TruckGeometry = _GEOM) -> Rollout:
-    """Drive the truck along `plan` (N, 3) world waypoints, one every DT, from `init`."""
-    plan = np.asarray(plan, dtype=float)
-    n = len(plan)
-    path = np.concatenate([[[init.x, init.y]], plan[:, :2]])
-    yaw_path = np.unwrap(np.concatenate([[init.yaw], plan[:, 2]]))
-    seg = np.diff(path, axis=0)
-    seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    moving = seg_len > _MIN_SEGMENT_M
-    kappa_seg = np.where(moving, np.diff(yaw_path) / np.maximum(seg_len, _MIN_SEGMENT_M), 0.0)
-    v_ref, a_ref = _timing(cum)
-    lim = TRUCK_LIMITS
-    tau = TAU_ACCEL["truck"]
-    sub = DT / SUBSTEPS
-    state = (init.x, init.y, init.yaw, init.trailer_yaw)
-    v, acc, steer = init.v, init.acc, init.steer
-    states = np.zeros((n + 1, len(STATE)))
-    lateral = np.zeros(n + 1)
-    i = 0
-    for k in range(n + 1):
-        x, y, yaw = state[0], state[1], state[2]
-        i, u, e_y = _project(path, seg, seg_len, i, x, y)
-        states[k] = (*state, v, acc, steer)
-        lateral[k] = abs(e_y)
-        if k == n:
-            break
-        heading = yaw_path[i] + min(u, 1.0) * (yaw_path[i + 1] - yaw_path[i])  # the plan's own heading
+class PathTracker:
+    """The controller of the module docstring on one plan: `command` gives the (acceleration, steering)
+    commands at step k of the plan's clock from the vehicle's state, held for DT by `advance`. `track`
+    runs it over the whole plan; the closed loop (truckvla.closed_loop) runs a few steps of each plan
+    against reactive traffic before it replans."""
+
+    def __init__(self, plan: np.ndarray, init: InitialState, cfg: TrackerConfig, geom: TruckGeometry = _GEOM):
+        plan = np.asarray(plan, dtype=float)
+        self.cfg, self.geom = cfg, geom
+        self.path = np.concatenate([[[init.x, init.y]], plan[:, :2]])
+        self.yaw_path = np.unwrap(np.concatenate([[init.yaw], plan[:, 2]]))
+        self.seg = np.diff(self.path, axis=0)
+        self.seg_len = np.hypot(self.seg[:, 0], self.seg[:, 1])
+        self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        moving = self.seg_len > _MIN_SEGMENT_M
+        curvature = np.diff(self.yaw_path) / np.maximum(self.seg_len, _MIN_SEGMENT_M)
+        self.kappa_seg = np.where(moving, curvature, 0.0)
+        self.v_ref, self.a_ref = _timing(self.cum)
+        self.segment = 0  # the path segment the vehicle was last projected on
+
+    def project(self, x: float, y: float) -> tuple[int, float, float]:
+        """(segment, fraction along it, signed offset left of the path) of the VCP; moves `segment`."""
+        self.segment, u, e_y = _project(self.path, self.seg, self.seg_len, self.segment, x, y)
+        return self.segment, u, e_y
+
+    def command(self, k: int, state: np.ndarray, projection: tuple[int, float, float]) -> tuple[float, float]:
+        """(a_cmd, steer_cmd) at plan step k for state (STATE order) projected on the path at `projection`."""
+        cfg, lim = self.cfg, TRUCK_LIMITS
+        x, y, yaw, _, v, _, _ = state
+        i, u, e_y = projection
+        heading = self.yaw_path[i] + min(u, 1.0) * (self.yaw_path[i + 1] - self.yaw_path[i])  # the plan's own
         e_psi = (yaw - heading + math.pi) % (2 * math.pi) - math.pi
         preview = max(cfg.preview_min_m, v * cfg.preview_time_s)
-        kappa = kappa_seg[i] - e_y / preview**2 - 2.0 * cfg.damping * e_psi / preview
-        steer_cmd = min(max(math.atan(geom.wheelbase * kappa), -lim.steer_max), lim.steer_max)
-        s_along = cum[i] + u * seg_len[i]
-        a_cmd = a_ref[k] + cfg.speed_gain * (v_ref[k] - v) + cfg.position_gain * (cum[k] - s_along)
-        a_cmd = min(max(a_cmd, -cfg.brake_max), cfg.accel_max)
-        for _ in range(SUBSTEPS):
-            acc += (a_cmd - acc) * sub / tau
-            steer += min(max(steer_cmd - steer, -lim.steer_rate * sub), lim.steer_rate * sub)
-            state = step_truck(state, v, steer, sub, geom)
-            v = max(v + acc * sub, 0.0)
-            if v == 0.0:
-                acc = max(acc, 0.0)
+        kappa = self.kappa_seg[i] - e_y / preview**2 - 2.0 * cfg.damping * e_psi / preview
+        steer_cmd = min(max(math.atan(self.geom.wheelbase * kappa), -lim.steer_max), lim.steer_max)
+        s_along = self.cum[i] + u * self.seg_len[i]
+        a_cmd = (self.a_ref[k] + cfg.speed_gain * (self.v_ref[k] - v)
+                 + cfg.position_gain * (self.cum[k] - s_along))
+        return min(max(a_cmd, -cfg.brake_max), cfg.accel_max), steer_cmd
+
+
+def advance(state: tuple, a_cmd: float, steer_cmd: float, geom: TruckGeometry = _GEOM) -> tuple:
+    """The vehicle (STATE order) after DT under held commands: SUBSTEPS of the world's kinematic
+    tractor-semitrailer through its throttle/brake lag and steer-rate limit."""
+    x, y, yaw, trailer_yaw, v, acc, steer = state
+    pose = (x, y, yaw, trailer_yaw)
+    lim, tau, sub = TRUCK_LIMITS, TAU_ACCEL["truck"], DT / SUBSTEPS
+    for _ in range(SUBSTEPS):
+        acc += (a_cmd - acc) * sub / tau
+        steer += min(max(steer_cmd - steer, -lim.steer_rate * sub), lim.steer_rate * sub)
+        pose = step_truck(pose, v, steer, sub, geom)
+        v = max(v + acc * sub, 0.0)
+        if v == 0.0:
+            acc = max(acc, 0.0)
+    return (*pose, v, acc, steer)
+
+
+def track(plan: np.ndarray, init: InitialState, cfg: TrackerConfig, geom: TruckGeometry = _GEOM) -> Rollout:
+    """Drive the truck along `plan` (N, 3) world waypoints, one every DT, from `init`."""
+    n = len(plan)
+    tracker = PathTracker(plan, init, cfg, geom)
+    state = (init.x, init.y, init.yaw, init.trailer_yaw, init.v, init.acc, init.steer)
+    states = np.zeros((n + 1, len(STATE)))
+    lateral = np.zeros(n + 1)
+    for k in range(n + 1):
+        projection = tracker.project(state[0], state[1])
+        states[k] = state
+        lateral[k] = abs(projection[2])
+        if k == n:
+            break
+        state = advance(state, *tracker.command(k, state, projection), geom)
     return Rollout(states, lateral)
 
 

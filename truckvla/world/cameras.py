@@ -586,6 +586,14 @@ class DriveRenderer:
             )
         self._range = max(c.max_range for c in rig.cameras)
 
+    def set_frame(self, i: int, ego: np.ndarray, trailer_yaw: float, actor_poses: np.ndarray) -> None:
+        """Frame i's state, for a drive rendered while it is simulated (truckvla.closed_loop): the ego
+        (x, y, yaw, ...), the trailer yaw (NaN for a car) and every actor's (x, y, yaw) (A, 3)."""
+        self._ego[i] = ego[: self._ego.shape[1]]
+        self._trailer_yaw[i] = trailer_yaw
+        self._s_ego[i] = road_arclength(self.drive.road, self._ego[i : i + 1, :2])[0]
+        self._actor_poses[:, i] = actor_poses
+
     # -- per-frame world geometry (shared by all cameras) --------------------------------------
 
     def _ground(self, i: int) -> tuple[np.ndarray, list[tuple[int, tuple]]]:

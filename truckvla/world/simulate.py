@@ -39,58 +39,66 @@ def _traffic_profiles(scn: Scenario):
     return v_allow, k_ahead
 
 
-def simulate_scenario(scn: Scenario) -> Drive:
-    spec = scn.spec
-    truck = spec.vehicle == "truck"
-    style = draw_style(np.random.default_rng([spec.seed, 7]), spec.vehicle)
-    driver = Driver(scn, style)
-    v_profile, k_ahead = _traffic_profiles(scn)
-    n_lanes = scn.road.n_lanes
-    masks = [np.isin(np.arange(n_lanes), c.lanes) for c in scn.closures]
-    closed = [
-        (m, c.s_start - 250.0, c.s_end + 30.0) for m, c in zip(masks, scn.closures, strict=True) if c.lanes
-    ]
-    obstacles = [(m, c.s_start) for m, c in zip(masks, scn.closures, strict=True) if c.lanes]
-    traffic = Traffic(
-        scn.traffic, n_lanes, scn.road.lane_width, scn.shift, v_profile, k_ahead, DS, closed, obstacles
-    )
+class World:
+    """One scenario's world, stepped at the log rate: the traffic, the expert driver and the ego state.
 
-    g = driver.geom
-    L1 = g.wheelbase
-    c, L2 = (g.kingpin_offset, g.trailer_wheelbase) if truck else (0.0, 1.0)
-    heading, kappa = driver.heading, driver.kappa
-    s0 = scn.ego_s0
-    k0 = float(np.interp(s0, scn.road.s, scn.kappa))
-    yaw0 = float(np.interp(s0, scn.road.s, scn.road.heading))
-    e = EgoState(
-        s=s0,
-        d=driver.d_ref(0.0, s0),
-        yaw=yaw0,
-        yaw2=yaw0 - (steady_articulation(k0, g) if truck else 0.0),
-        v=driver.initial_speed(),
-        acc=0.0,
-        steer=math.atan(k0 * L1),
-    )
-    lim = driver.lim
-    tau_a, tau_s = TAU_ACCEL[spec.vehicle], style.steer_lag
-    dt = DT / SUBSTEPS
-    v_max = lim.v_max
+    `simulate_scenario` lets the expert drive every step (`expert_step`); the closed loop
+    (truckvla.closed_loop) lets it drive the history and then steps the traffic itself against an ego
+    another controller moves. The ego's kinematics are in road coordinates (module docstring).
+    """
 
-    n = scn.n_frames
-    ego = np.zeros((n, 5))  # s, d, yaw, yaw2, v
-    t_s = np.zeros((n, traffic.n))
-    t_d = np.zeros((n, traffic.n))
-    for k in range(n):
-        ego[k] = (e.s, e.d, e.yaw, e.yaw2, e.v)
-        t_s[k], t_d[k] = traffic.s, traffic.d
-        if k == n - 1:
-            break
-        t = k * DT
-        view = driver.view(e, traffic)
-        driver.decide(t, e, traffic)
-        a_tgt, kappa_cmd = driver.control(t, e, traffic)
-        traffic.step(t, DT, view)
-        steer_cmd = math.atan(kappa_cmd * L1)
+    def __init__(self, scn: Scenario):
+        self.scn = scn
+        spec = scn.spec
+        self.truck = spec.vehicle == "truck"
+        self.style = draw_style(np.random.default_rng([spec.seed, 7]), spec.vehicle)
+        self.driver = Driver(scn, self.style)
+        v_profile, k_ahead = _traffic_profiles(scn)
+        n_lanes = scn.road.n_lanes
+        masks = [np.isin(np.arange(n_lanes), c.lanes) for c in scn.closures]
+        closed = [
+            (m, c.s_start - 250.0, c.s_end + 30.0)
+            for m, c in zip(masks, scn.closures, strict=True)
+            if c.lanes
+        ]
+        obstacles = [(m, c.s_start) for m, c in zip(masks, scn.closures, strict=True) if c.lanes]
+        self.traffic = Traffic(
+            scn.traffic, n_lanes, scn.road.lane_width, scn.shift, v_profile, k_ahead, DS, closed, obstacles
+        )
+        g = self.driver.geom
+        s0 = scn.ego_s0
+        k0 = float(np.interp(s0, scn.road.s, scn.kappa))
+        yaw0 = float(np.interp(s0, scn.road.s, scn.road.heading))
+        self.ego = EgoState(
+            s=s0,
+            d=self.driver.d_ref(0.0, s0),
+            yaw=yaw0,
+            yaw2=yaw0 - (steady_articulation(k0, g) if self.truck else 0.0),
+            v=self.driver.initial_speed(),
+            acc=0.0,
+            steer=math.atan(k0 * g.wheelbase),
+        )
+
+    def expert_step(self, t: float) -> None:
+        """The expert drives from t to t + DT; the traffic reacts to it."""
+        driver, e = self.driver, self.ego
+        view = driver.view(e, self.traffic)
+        driver.decide(t, e, self.traffic)
+        a_tgt, kappa_cmd = driver.control(t, e, self.traffic)
+        self.traffic.step(t, DT, view)
+        self.integrate_ego(a_tgt, math.atan(kappa_cmd * driver.geom.wheelbase))
+
+    def integrate_ego(self, a_tgt: float, steer_cmd: float) -> None:
+        """DT of the ego under held acceleration and steering commands (SUBSTEPS of exact Frenet
+        kinematics through the throttle/brake lag and the driver's steering lag and rate limit)."""
+        driver, e = self.driver, self.ego
+        g, lim = driver.geom, driver.lim
+        L1 = g.wheelbase
+        c, L2 = (g.kingpin_offset, g.trailer_wheelbase) if self.truck else (0.0, 1.0)
+        heading, kappa = driver.heading, driver.kappa
+        tau_a, tau_s = TAU_ACCEL[self.scn.spec.vehicle], self.style.steer_lag
+        dt = DT / SUBSTEPS
+        v_max = lim.v_max
         s, d, yaw, yaw2, v, acc, steer = e.s, e.d, e.yaw, e.yaw2, e.v, e.acc, e.steer
         for _ in range(SUBSTEPS):
             acc += (a_tgt - acc) * dt / tau_a
@@ -112,7 +120,23 @@ def simulate_scenario(scn: Scenario) -> Drive:
             if v == 0.0:
                 acc = max(acc, 0.0)
         e.s, e.d, e.yaw, e.yaw2, e.v, e.acc, e.steer = s, d, yaw, yaw2, v, acc, steer
-    return _drive(scn, style, ego, t_s, t_d)
+
+
+def simulate_scenario(scn: Scenario) -> Drive:
+    world = World(scn)
+    traffic = world.traffic
+    n = scn.n_frames
+    ego = np.zeros((n, 5))  # s, d, yaw, yaw2, v
+    t_s = np.zeros((n, traffic.n))
+    t_d = np.zeros((n, traffic.n))
+    for k in range(n):
+        e = world.ego
+        ego[k] = (e.s, e.d, e.yaw, e.yaw2, e.v)
+        t_s[k], t_d[k] = traffic.s, traffic.d
+        if k == n - 1:
+            break
+        world.expert_step(k * DT)
+    return _drive(scn, world.style, ego, t_s, t_d)
 
 
 def _wrap(a):
