@@ -41,6 +41,7 @@ from truckvla.closed_loop import (
     CTRVPlanner,
     ExpertDriver,
     LearnedPlanner,
+    OnlineEncoder,
     Planner,
     write_mcap,
 )
@@ -81,9 +82,10 @@ def planners(p: Params) -> dict[str, Planner]:
     except CheckpointError as e:
         raise StageError(str(e)) from None
     out: dict[str, Planner] = {EXPERT: ExpertDriver(), CTRV.name: CTRVPlanner(CTRV.name)}
+    encoder = OnlineEncoder(backbone)
     for group in groups:
         for name, methods in group.split().items():
-            out[name] = LearnedPlanner(name, methods, backbone)
+            out[name] = LearnedPlanner(name, methods, encoder)
     return {m: out[m] for m in METHODS}
 
 
@@ -101,7 +103,7 @@ def check_backbone(p: Params) -> str:
     return backbone_id
 
 
-def test_logs(p: Params) -> tuple[list[tuple[str, dict]], list[dict]]:
+def drivable_logs(p: Params) -> tuple[list[tuple[str, dict]], list[dict]]:
     """[(log path, its scenario)] of the test logs the world can drive, the first
     closed_loop.scenarios_per_family of each family by scenario id, and the logs it cannot drive."""
     table = ScenarioTable.load(p.ingest.scenario_table) if p.ingest.scenario_table else None
@@ -179,7 +181,7 @@ def main() -> None:
     check_backbone(p)
     planners(p)  # fail here, naming the stage of a missing model, before any worker starts
     seeds = list(p.eval.seeds[: cfg.seeds])
-    logs, not_driven = test_logs(p)
+    logs, not_driven = drivable_logs(p)
     for item in not_driven:
         print(f"warning: {item['file']}: not driven: {item['reason']}")
     if not logs:

@@ -33,7 +33,7 @@ SHARD_IDS = load_params(Path(__file__).resolve().parents[1] / "params.yaml").sha
 SYNTH = {f"synth@{k}" for k in SHARD_IDS}
 EMBED = {f"embed@{k}" for k in SHARD_IDS}
 SHARDS = (*sorted(SYNTH), "synth_report", *sorted(EMBED))
-STAGES = (*SHARDS, "ingest", "split", "base", "sft", "fvs", "eval", "score", "report")
+STAGES = (*SHARDS, "ingest", "split", "base", "sft", "fvs", "eval", "score", "closed_loop", "report")
 SWEEP = [f"sweep@{s}-{b}-{d}" for s in ("targeted", "general") for b in (2, 10, 100, 200) for d in range(3)]
 
 
@@ -82,17 +82,18 @@ def test_a_second_repro_skips_every_stage(smoke_repo):
 ALL_TRAINED = {"base", "sft", "fvs", "eval", *SWEEP}
 # (a key of the active profile's override, a new value, exactly the stages that read it and so go stale)
 PROFILE_EDITS = [
-    ("profiles.smoke.synth.duration_s", 11.0, SYNTH),
+    ("profiles.smoke.synth.duration_s", 11.0, {*SYNTH, "closed_loop"}),  # closed_loop: the rig
     ("profiles.smoke.compute.amp", True, {*EMBED, *ALL_TRAINED}),  # every stage running a model
-    ("profiles.smoke.ingest.strict", True, {"ingest", "score"}),  # score reads ingest.topics
+    ("profiles.smoke.ingest.strict", True, {"ingest", "score", "closed_loop"}),  # both read ingest.topics
     ("profiles.smoke.split.val_fraction", 0.3, {"split", *SWEEP}),
-    ("profiles.smoke.embed.batch_windows", 8, EMBED),
+    ("profiles.smoke.embed.batch_windows", 8, {*EMBED, "closed_loop"}),  # closed_loop runs it online
     ("profiles.smoke.expert.n_heads", 2, ALL_TRAINED),
     ("profiles.smoke.base.train.lr", 2.0e-3, {"base"}),
     ("profiles.smoke.sft.train.lr", 1.0e-4, {"sft", *SWEEP}),
     ("profiles.smoke.fvs.lambda_b", 2.0, {"fvs", "eval"}),  # eval compares fvs.alpha with each model's
-    ("profiles.smoke.eval.windows_per_scenario", 2, {"eval", *SWEEP}),
-    ("profiles.smoke.score.ttc_bound_s", 2.0, {"score"}),
+    ("profiles.smoke.eval.windows_per_scenario", 2, {"eval", "closed_loop", *SWEEP}),  # closed_loop: seeds
+    ("profiles.smoke.score.ttc_bound_s", 2.0, {"score", "closed_loop"}),
+    ("profiles.smoke.closed_loop.replan_hz", 1.0, {"closed_loop"}),
     ("profiles.smoke.report.qualitative_windows", 2, {"report"}),
     ("profiles.smoke.orchestration.retries", 5, set()),  # no stage reads orchestration (but accepted_dir)
     ("profiles.paper.fvs.lambda_b", 2.0, set()),  # not the active profile

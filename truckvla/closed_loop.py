@@ -32,8 +32,8 @@ import cv2
 import numpy as np
 import torch
 
-from truckvla.actions import N_FUTURE, estimate_v0
-from truckvla.backbones import decode_image
+from truckvla.actions import N_FUTURE, N_HISTORY, estimate_v0
+from truckvla.backbones import decode_image, history_tokens
 from truckvla.baselines import ctrv_predict
 from truckvla.cache import OnlineContext
 from truckvla.config import TrackerConfig, WindowConfig
@@ -150,34 +150,61 @@ class ExpertDriver(Planner):
         return view
 
 
-class LearnedPlanner(Planner):
-    """A trained model (one method of an ExpertMethods group) run live: the frozen backbone encodes the
-    window through truckvla.cache.OnlineContext (nothing from the cache), the expert samples one
-    candidate from the tick's noise."""
+class OnlineEncoder:
+    """The frozen backbone run on closed-loop windows through truckvla.cache.OnlineContext (nothing from
+    the cache), shared by the planners of a scenario's methods. Every method takes over from the same
+    logged history, so their first windows are one: its tokens are kept for the next method."""
 
-    needs_images = True
-
-    def __init__(self, name: str, methods: ExpertMethods, backbone, batch_windows: int = 1):
-        if methods.names != [name]:
-            raise ValueError(f"{name}: a planner runs one method, its group has {methods.names}")
-        self.name, self.methods, self.backbone = name, methods, backbone
+    def __init__(self, backbone):
+        self.backbone = backbone
+        self.contexts = OnlineContext(backbone, self._load, batch_windows=1)
         self._window: tuple[np.ndarray, np.ndarray] | None = None
-        self.contexts = OnlineContext(backbone, self._load, batch_windows=batch_windows)
+        self._first: tuple[tuple, torch.Tensor] | None = None  # the last first-tick window and its tokens
 
     def _load(self, window_ids):
         images, history = self._window
         return images[None], history[None]
 
-    def plan(self, obs: Observation, timings: dict[str, float]) -> np.ndarray:
-        start = time.perf_counter()
+    def encode(self, obs: Observation) -> torch.Tensor:
+        """[1, n_tokens, dim] tokens of the observation's window."""
+        key = (obs.window_id, obs.history.tobytes(), obs.images)
+        if obs.tick == 0 and self._first is not None and self._first[0] == key:
+            return self._first[1]
         size = self.backbone.input_size
         self._window = (np.stack([decode_image(b, size) for b in obs.images]), obs.history.astype(np.float32))
-        history = torch.as_tensor(self._window[1])[None]
+        tokens = self.contexts.get([obs.window_id])
+        if obs.tick == 0:
+            self._first = (key, tokens)
+        return tokens
+
+    def history_only(self, obs: Observation) -> torch.Tensor:
+        """The tokens a blind model sees: its image tokens are zeroed (truckvla.training.WithoutImages), so
+        only the history span, the fixed map every backbone ends with (backbones.history_tokens), is made."""
+        history = torch.as_tensor(obs.history, dtype=torch.float32)[None]
+        tokens = torch.zeros(1, self.backbone.n_tokens, self.backbone.dim)
+        tokens[:, -N_HISTORY:] = history_tokens(history, self.backbone.dim)
+        return tokens
+
+
+class LearnedPlanner(Planner):
+    """A trained model (one method of an ExpertMethods group) run live: the shared OnlineEncoder encodes
+    the window, the expert samples one candidate from the tick's noise (tick_noise). A blind model reads
+    no cameras (its image tokens are zeroed), so its windows carry none."""
+
+    def __init__(self, name: str, methods: ExpertMethods, encoder: OnlineEncoder):
+        if methods.names != [name]:
+            raise ValueError(f"{name}: a planner runs one method, its group has {methods.names}")
+        self.name, self.methods, self.encoder = name, methods, encoder
+        self.needs_images = not methods.blind
+
+    def plan(self, obs: Observation, timings: dict[str, float]) -> np.ndarray:
+        start = time.perf_counter()
+        context = self.encoder.encode(obs) if self.needs_images else self.encoder.history_only(obs)
+        encoded = time.perf_counter()
+        history = torch.as_tensor(obs.history, dtype=torch.float32)[None]
         ids = (obs.window_id,)
         windows = WindowSet(ids, ids, ("",), ("",), history, torch.zeros(1, N_FUTURE, 3),
                             estimate_v0(history.double()).float(), torch.zeros(1, N_FUTURE, 2))
-        context = self.contexts.get(ids)
-        encoded = time.perf_counter()
         noise = tick_noise(obs.seed, obs.world.spec.scenario_id, obs.tick)
         with torch.no_grad():
             out = self.methods.predict(windows, _Fixed(ids, context), noise)[self.name]
@@ -307,6 +334,9 @@ class ClosedLoopWorld:
             poses[n_scripted:, k] = np.stack([x, y, _wrap(heading + np.arctan2(dd, np.maximum(ds, 0.05)))], 1)
 
         def render(k: int) -> None:
+            """Frame k, once the traffic has stepped to k + 1 (its heading needs both neighbours)."""
+            if k < n - 1:
+                traffic_s[k + 1], traffic_d[k + 1] = traffic.s, traffic.d
             traffic_frame(k)
             if renderer is None:
                 return
@@ -393,7 +423,6 @@ class ClosedLoopWorld:
             plan_step += 1
             timings["simulate"] += time.perf_counter() - begin
         self._k = n - 1
-        traffic_frame(n - 1)
         render(n - 1)
         for j in range(n_scripted, len(actors)):
             actors[j].poses[:] = poses[j]
