@@ -393,10 +393,10 @@ class ClosedLoopWorld:
             tick = (k - self.start) % self.steps_per_plan == 0
             plan = None
             if tick and not planner.needs_images:
-                begin = time.perf_counter()
                 obs = observe(k, len(observations), False)
-                plan = planner.plan(obs, timings)
-                timings["plan"] += time.perf_counter() - begin
+                begin, own = time.perf_counter(), timings["encode"] + timings["sample"]
+                plan = planner.plan(obs, timings)  # a model times its own encode and sample
+                timings["plan"] += time.perf_counter() - begin - (timings["encode"] + timings["sample"] - own)
                 observations.append(obs)
             begin = time.perf_counter()
             view = planner.view(float(t[k]), self) or self._footprint_view()
