@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon as Patch  # noqa: E402
 
 from stages.catalog import trajectory_style  # noqa: E402
+from truckvla.scoring.scene import ScoringScene  # noqa: E402
 from truckvla.scoring.windows import LOGGED  # noqa: E402
 from truckvla.world.vehicles import box_corners, footprint_boxes  # noqa: E402
 
@@ -42,6 +43,36 @@ def pick(candidates: list[tuple], n: int) -> list[tuple]:
     return out
 
 
+def frame(origin: np.ndarray):
+    """World xy (..., 2) -> the frame of `origin` (x, y, yaw): forward right, left up."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+
+    def local(xy):
+        d = np.asarray(xy, float) - origin[:2]
+        return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+    return local
+
+
+def draw_boxes(ax, boxes: np.ndarray, local, **style) -> None:
+    """Boxes (..., 5) as patches in the frame `local` maps to (matplotlib Patch keywords in `style`)."""
+    for corners in box_corners(np.asarray(boxes, float).reshape(-1, 5)):
+        ax.add_patch(Patch(local(corners), closed=True, **style))
+
+
+def draw_scene(ax, scene: ScoringScene, local) -> None:
+    """The travelled way (grey), the closed regions (red), the devices (orange) and the other statics."""
+    layers = [(scene.lanes, "0.85", 1.0), *((g, "tab:red", 0.35) for g in scene.closed)]
+    for geom, colour, alpha in layers:
+        for poly in getattr(geom, "geoms", [geom]):
+            if poly.geom_type == "Polygon":
+                ax.add_patch(Patch(local(np.array(poly.exterior.coords)), closed=True, fc=colour,
+                                   alpha=alpha, ec="none"))
+    statics = scene.logged.statics
+    draw_boxes(ax, statics[scene.is_device], local, fc="tab:orange", ec="none")
+    draw_boxes(ax, statics[~scene.is_device], local, fc="0.4", ec="none")
+
+
 def draw_footprints(candidates: list[tuple], path: Path, n: int) -> None:
     """candidates: [(window_id, ScoringScene, WindowResult, plan keys to draw)]; one panel per window
     in the window's t0 frame (forward right, left up), with the logged rollout for reference."""
@@ -49,37 +80,16 @@ def draw_footprints(candidates: list[tuple], path: Path, n: int) -> None:
     fig, axes = plt.subplots(max(len(panels), 1), 1, figsize=(11, 3.2 * max(len(panels), 1)), dpi=110,
                              squeeze=False)
     for ax, (window_id, scene, result, keys) in zip(axes[:, 0], panels, strict=False):
-        o = result.origin
-        c, s = math.cos(o[2]), math.sin(o[2])
-
-        def local(xy, c=c, s=s, o=o):
-            xy = np.asarray(xy, float)
-            d = xy - o[:2]
-            return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-
-        layers = [(scene.lanes, "0.85", 1.0), *((g, "tab:red", 0.35) for g in scene.closed)]
-        for geom, colour, alpha in layers:
-            for poly in getattr(geom, "geoms", [geom]):
-                if poly.geom_type == "Polygon":
-                    ax.add_patch(Patch(local(np.array(poly.exterior.coords)), closed=True, fc=colour,
-                                       alpha=alpha, ec="none"))
-        statics = scene.logged.statics
-        for box, device in zip(statics, scene.is_device, strict=True):
-            ax.add_patch(Patch(local(box_corners(box)), closed=True, fc="tab:orange" if device else "0.4",
-                               ec="none"))
+        local = frame(result.origin)
+        draw_scene(ax, scene, local)
         t0 = float(window_id.split("@")[1])
         agents, valid = scene.logged.actor_boxes(np.array([t0]))
-        for box, ok in zip(agents[0], valid[0], strict=True):
-            if ok:
-                ax.add_patch(Patch(local(box_corners(box)), closed=True, fc="none", ec="tab:purple", lw=1))
+        draw_boxes(ax, agents[0][valid[0]], local, fc="none", ec="tab:purple", lw=1)
         for key in [LOGGED, *keys]:
             label, colour = trajectory_style(LOGGED if key == LOGGED else key[0])
             st = result.rollouts[key].states
-            boxes = footprint_boxes(st[:, :3], st[:, 3], "truck")[::EVERY]
-            for step in boxes:
-                for part in step:
-                    ax.add_patch(Patch(local(box_corners(part)), closed=True, fc="none", ec=colour, lw=0.8,
-                                       ls="--" if key == LOGGED else "-"))
+            footprints = footprint_boxes(st[:, :3], st[:, 3], "truck")[::EVERY]
+            draw_boxes(ax, footprints, local, fc="none", ec=colour, lw=0.8, ls="--" if key == LOGGED else "-")
             score = result.scores[key]
             ax.plot(*local(st[:, :2]).T, color=colour, lw=1.2, ls="--" if key == LOGGED else "-",
                     label=f"{label}: Truck-PDMS {score['pdms']:.2f}"
