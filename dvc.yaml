@@ -461,8 +461,10 @@ stages:
       - stages/catalog.py
       - stages/common.py
       - stages/report.py
+      - stages/report_closed_loop.py
       - stages/report_figures.py
       - stages/report_score.py
+      - stages/score_figure.py
       - stages/tracking.py
       - truckvla/__init__.py
       - truckvla/actions.py
@@ -474,14 +476,16 @@ stages:
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py
-      - truckvla/logs/__init__.py
-      - truckvla/logs/topics.py
+      - truckvla/logs
       - truckvla/metrics.py
+      - truckvla/scoring
       - truckvla/steering.py
       - truckvla/training.py
+      - truckvla/world
       - data/eval
       - data/sweep
       - data/score
+      - data/closed_loop      # metrics.json, per_scenario.parquet and the drives' MCAP logs (the figure)
       - data/windows
       - data/splits
     params:

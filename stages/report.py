@@ -6,6 +6,11 @@ Writes data/report/:
   table3.md/.csv    Truck-PDMS and its sub-scores (data/score), with the ADE-vs-PDMS rank correlation
                     and the paper's claims on Truck-PDMS in report.md
   footprints.png    the score stage's simulated tractor and trailer footprints over a few test scenes
+  table4.md/.csv    closed-loop Truck-PDMS and events per method (data/closed_loop), the expert first
+  table4_family.md/.csv  the same per scenario family
+  closed_loop.json  the rank agreement of open-loop ADE, non-reactive and closed-loop Truck-PDMS, and
+                    each method's worst closed-loop drive
+  closed_loop.png   each method's worst closed-loop drive, drawn from its MCAP log
   data_sweep.png    test ADE@6.4s vs training scenarios (targeted, general; +-1 std over draws)
   data_sweep.md/.csv  its table (both also logged on the sweep's parent MLflow run)
   qualitative.png   front camera frame and bird's-eye trajectories of a few test windows
@@ -14,7 +19,8 @@ Writes data/report/:
   provenance.json   the git commit, profile and params hash the report was made at
   report.md         all of it in one page
 Every number comes from data/eval/metrics.json, data/eval/per_scenario.parquet,
-data/sweep/*/metrics.json and data/score/metrics.json; none is typed by hand (the paper's are params
+data/sweep/*/metrics.json, data/score/metrics.json and per_window.parquet, and data/closed_loop; none
+is typed by hand (the paper's are params
 `report.paper`). The report is logged to the MLflow run `study`.
 """
 
@@ -43,6 +49,16 @@ from stages.catalog import (
     model,
 )
 from stages.common import StageError, params, run, write_json
+from stages.report_closed_loop import (
+    agreement,
+    closed_loop_figure,
+    closed_loop_markdown,
+    read_closed_loop,
+    table4,
+    table4_family,
+    worst_drives,
+    worst_record,
+)
 from stages.report_figures import write_figures
 from stages.report_score import SCORE, read_score, score_markdown, table3
 from stages.tracking import TrackedRun, Tracker, git_commit
@@ -344,6 +360,7 @@ def main() -> None:
     p = params()
     metrics = read_eval()
     score = read_score()
+    closed_metrics, closed_rows = read_closed_loop()
     members = read_sweep()
     manifest = json.loads(MANIFEST.read_text())
     corpus_sizes = {c: len(manifest["corpora"][c]["train"]) for c in ("targeted", "general")}
@@ -363,9 +380,19 @@ def main() -> None:
     cons = scenario_consistency(EVAL / "per_scenario.parquet")
     write_json(OUT / "consistency.json", cons)
     write_figures(OUT, metrics, curves, corpus_sizes, p.report.qualitative_windows)
+    t4, t4_family = table4(closed_metrics), table4_family(closed_metrics)
+    write_table("table4", *t4)
+    write_table("table4_family", *t4_family)
+    score_windows = pq.read_table(SCORE / "per_window.parquet",
+                                  columns=["method", "seed", "scenario_id", "pdms"]).to_pylist()
+    agreed = agreement(closed_metrics, closed_rows, score_windows, per_scenario)
+    worst = worst_drives(closed_rows)
+    write_json(OUT / "closed_loop.json", {"agreement": agreed, "worst_drives": worst_record(worst)})
+    closed_loop_figure(worst, OUT / "closed_loop.png")
     (OUT / "report.md").write_text(
         report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
         + score_markdown(score, t3[0])
+        + closed_loop_markdown(closed_metrics, t4[0], t4_family[0], agreed)
     )
     write_json(OUT / "provenance.json", {"profile": p.profile, "params_hash": params_hash(p), **git_commit()})
     tracker = Tracker(p.profile)
