@@ -86,6 +86,7 @@ CATALOG: tuple[Model, ...] = (CTRV, BASE, SFT_TARGETED, SFT_GENERAL, SFT_GENERAL
                               FAR_TRANSFORMER, FVS_MLP, FVS_TRANSFORMER, SFT_TARGETED_BLIND, SFT_HISTORY_ONLY)
 BY_NAME: dict[str, Model] = {m.name: m for m in CATALOG}
 STEERED_BASE = SFT_TARGETED  # the frozen expert Stage II refines
+EXPERT_DRIVER = "expert"  # the world's own driver as a policy: the closed loop's reference row (not a model)
 
 
 def model(name: str) -> Model:

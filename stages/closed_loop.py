@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-from stages.catalog import CATALOG, CTRV
+from stages.catalog import CATALOG, CTRV, EXPERT_DRIVER
 from stages.common import StageError, params, run, workers, write_json
 from stages.log_topics import topic_map
 from stages.models import load_methods
@@ -60,8 +60,7 @@ from truckvla.world.cameras import CameraRig
 
 OUT = Path("data/closed_loop")
 DRIVES = OUT / "drives"
-EXPERT = "expert"  # the world's expert driver as a policy: the reference row
-METHODS = (EXPERT, *(m.name for m in CATALOG))
+METHODS = (EXPERT_DRIVER, *(m.name for m in CATALOG))
 KEYS = (*SUBSCORES, *MEASURES, *EVENTS, "bad_plans")
 PHASES = ("simulate", "render", "window", "encode", "sample", "plan", "score", "write")
 
@@ -81,7 +80,7 @@ def planners(p: Params) -> dict[str, Planner]:
         groups, _ = load_methods(backbone.dim)
     except CheckpointError as e:
         raise StageError(str(e)) from None
-    out: dict[str, Planner] = {EXPERT: ExpertDriver(), CTRV.name: CTRVPlanner(CTRV.name)}
+    out: dict[str, Planner] = {EXPERT_DRIVER: ExpertDriver(), CTRV.name: CTRVPlanner(CTRV.name)}
     encoder = OnlineEncoder(backbone)
     for group in groups:
         for name, methods in group.split().items():

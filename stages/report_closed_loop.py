@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from stages.catalog import CATALOG, trajectory_style  # noqa: E402
+from stages.catalog import CATALOG, EXPERT_DRIVER, trajectory_style  # noqa: E402
 from stages.common import StageError  # noqa: E402
 from stages.score_figure import draw_boxes, draw_scene, frame  # noqa: E402
 from truckvla.logs.windows import interpolate_poses  # noqa: E402
@@ -24,7 +24,6 @@ from truckvla.scoring.windows import load_log  # noqa: E402
 from truckvla.world.vehicles import footprint_boxes  # noqa: E402
 
 CLOSED_LOOP = Path("data/closed_loop")
-EXPERT = "expert"  # stages.closed_loop's name for the world's expert driver, the reference row
 ADE = "ade@6.4s"
 # (metrics key, column label, format, higher is better; None: not ranked)
 TABLE4 = [
@@ -62,16 +61,16 @@ def read_closed_loop() -> tuple[dict, list[dict]]:
 
 
 def _label(method: str) -> str:
-    return "Expert driver (reference)" if method == EXPERT else trajectory_style(method)[0]
+    return "Expert driver (reference)" if method == EXPERT_DRIVER else trajectory_style(method)[0]
 
 
 def _style(method: str) -> tuple[str, str]:
-    return ("Expert driver", "black") if method == EXPERT else trajectory_style(method)
+    return ("Expert driver", "black") if method == EXPERT_DRIVER else trajectory_style(method)
 
 
 def _ordered(methods: dict) -> list[str]:
     """The expert first, then the catalog's order."""
-    return [m for m in (EXPERT, *(m.name for m in CATALOG)) if m in methods]
+    return [m for m in (EXPERT_DRIVER, *(m.name for m in CATALOG)) if m in methods]
 
 
 def _cell(stat: dict | None, fmt: str) -> str:
@@ -90,11 +89,12 @@ def _table(metrics: dict, columns: list[tuple]) -> tuple[str, list[list[str]]]:
     rows = [["method", *(f"{name}_{part}" for _, name, *_ in columns for part in ("mean", "std"))]]
     texts = {m: [] for m in methods}
     for _, _, stats, fmt, higher in columns:
-        values = [s["mean"] for m in methods if m != EXPERT and (s := stats.get(m)) and s["mean"] is not None]
+        values = [s["mean"] for m in methods
+                  if m != EXPERT_DRIVER and (s := stats.get(m)) and s["mean"] is not None]
         best = None if higher is None or not values else (max if higher else min)(values)
         for m in methods:
             text, stat = _cell(stats.get(m), fmt), stats.get(m)
-            bold = m != EXPERT and best is not None and stat is not None and stat["mean"] == best
+            bold = m != EXPERT_DRIVER and best is not None and stat is not None and stat["mean"] == best
             texts[m].append(f"**{text}**" if bold else text)
     for m in methods:
         md.append(f"| {_label(m)} | " + " | ".join(texts[m]) + " |")
@@ -147,8 +147,8 @@ def agreement(metrics: dict, closed: list[dict], score_windows: list[dict],
     values = {"ade": _means(eval_scenarios, ADE, seeds, scenarios),
               "open_loop_pdms": _means(score_windows, "pdms", seeds, scenarios),
               "closed_loop_pdms": _means(closed, "pdms", seeds, scenarios)}
-    keys = sorted(set.intersection(*(set(v) for v in values.values())) - {(EXPERT, s) for s in scenarios},
-                  key=lambda k: ([m.name for m in CATALOG].index(k[0]), k[1]))
+    common = set.intersection(*(set(v) for v in values.values())) - {(EXPERT_DRIVER, s) for s in scenarios}
+    keys = sorted(common, key=lambda k: ([m.name for m in CATALOG].index(k[0]), k[1]))
     methods = list(dict.fromkeys(m for m, _ in keys))
     method_means = {name: {m: float(np.mean([v[k] for k in keys if k[0] == m])) for m in methods}
                     for name, v in values.items()}

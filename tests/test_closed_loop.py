@@ -17,7 +17,8 @@ import yaml
 from foreign_logs import Drive as ForeignDrive
 from foreign_logs import write_foxglove
 
-from stages.closed_loop import EXPERT, METHODS, PHASES, drivable_logs
+from stages.catalog import EXPERT_DRIVER
+from stages.closed_loop import METHODS, PHASES, drivable_logs
 from stages.synth import corpus_specs, synth_one
 from truckvla.backbones import build_backbone
 from truckvla.closed_loop import (
@@ -214,7 +215,7 @@ def test_the_stage_drives_every_method_through_every_scenario_and_logs_each_driv
     assert sorted((r["method"], r["scenario_id"]) for r in rows) == sorted(
         (m, s) for m in METHODS for s in scenarios)
     for r in rows:
-        if r["method"] == EXPERT:
+        if r["method"] == EXPERT_DRIVER:
             assert all(r[k] == 0 for k in EVENTS), r
         assert r["ticks"] > 0 and r["bad_plans"] == 0 and 0.0 <= r["pdms"] <= 1.0
         log = read_log(root / "data/closed_loop/drives" / r["method"] / f"seed{r['seed']}"

@@ -14,12 +14,12 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.stats import spearmanr
 
-from stages.catalog import CATALOG
+from stages.catalog import CATALOG, EXPERT_DRIVER
 from stages.common import StageError
 from stages.report_closed_loop import closed_loop_figure, read_closed_loop
 from truckvla.logs.mcap_reader import read_log
 
-METHODS = ["expert", *(m.name for m in CATALOG)]
+METHODS = [EXPERT_DRIVER, *(m.name for m in CATALOG)]
 MODELS = METHODS[1:]
 COLUMNS = ("pdms", "collision", "closed_intrusion_m2", "road_edge_m2", "device_strikes", "device_clearance_m",
            "progress_ratio", "comfort_violations")
