@@ -25,11 +25,11 @@ import numpy as np
 import shapely
 
 from truckvla.config import ScoreConfig
-from truckvla.scoring.planning_score import COMFORT_WINDOW, WindowScene, score_rollout
+from truckvla.scoring.planning_score import WindowScene, comfort_steps, score_rollout
 from truckvla.scoring.scene import ScoringScene
-from truckvla.scoring.tracker import DT, Rollout, savgol
+from truckvla.scoring.tracker import DT, Rollout
 from truckvla.world.road import to_road
-from truckvla.world.vehicles import G, box_corners, boxes_overlap, footprint_boxes
+from truckvla.world.vehicles import box_corners, boxes_overlap, footprint_boxes
 
 EVENTS = ("collision", "static_collision", "closed_intrusion_m2", "road_edge_m2", "progress_ratio",
           "comfort_violations")
@@ -83,14 +83,4 @@ def score_drive(states: np.ndarray, tracking_error: np.ndarray, actors, actor_po
 
 def comfort_violations(states: np.ndarray, cfg: ScoreConfig) -> int:
     """Steps at which any comfort or stability limit is exceeded (the C term's checks, per step)."""
-    c = cfg.comfort
-    window = min(COMFORT_WINDOW, len(states) - (1 - len(states) % 2))
-    v, yaw = states[:, 4], np.unwrap(states[:, 2])
-    acc, jerk = savgol(v, window, 1), savgol(v, window, 2)
-    yaw_rate, yaw_acc = savgol(yaw, window, 1), savgol(yaw, window, 2)
-    lat = v * yaw_rate
-    bad = ((acc < c.lon_accel_min) | (acc > c.lon_accel_max) | (np.abs(lat) > c.lat_accel_max)
-           | (np.abs(jerk) > c.lon_jerk_max) | (np.abs(yaw_rate) > c.yaw_rate_max)
-           | (np.abs(yaw_acc) > c.yaw_accel_max)
-           | (1.0 - np.abs(lat) / (c.rollover_threshold_g * G) < c.rollover_margin_min))
-    return int(bad.sum())
+    return int((~comfort_steps(states, cfg)[0]).sum())

@@ -226,19 +226,24 @@ def _progress(st, ws: WindowScene) -> float:
     return float(s[1] - s[0])
 
 
-def _comfort(st, cfg: ScoreConfig) -> tuple[float, float, float]:
-    """Derivatives of the simulated speed and yaw by a Savitzky-Golay fit (nuPlan and NAVSIM filter the
-    same way before their comfort bounds): a 10 Hz difference would turn integration steps into jerk."""
+def comfort_steps(st, cfg: ScoreConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per step: whether every comfort and stability limit holds, |lateral acceleration| and the rollover
+    margin. Derivatives of the simulated speed and yaw by a Savitzky-Golay fit (nuPlan and NAVSIM filter
+    the same way before their comfort bounds): a 10 Hz difference would turn integration steps into jerk."""
     c = cfg.comfort
     window = min(COMFORT_WINDOW, len(st) - (1 - len(st) % 2))
     v, yaw = st[:, 4], np.unwrap(st[:, 2])
     acc, jerk = savgol(v, window, 1), savgol(v, window, 2)
     yaw_rate, yaw_acc = savgol(yaw, window, 1), savgol(yaw, window, 2)
-    lat = v * yaw_rate
-    margin = 1.0 - np.abs(lat).max() / (c.rollover_threshold_g * G)
-    ok = (
-        acc.min() >= c.lon_accel_min and acc.max() <= c.lon_accel_max and np.abs(lat).max() <= c.lat_accel_max
-        and np.abs(jerk).max() <= c.lon_jerk_max and np.abs(yaw_rate).max() <= c.yaw_rate_max
-        and np.abs(yaw_acc).max() <= c.yaw_accel_max and margin >= c.rollover_margin_min
-    )
-    return float(ok), float(np.abs(lat).max()), float(margin)
+    lat = np.abs(v * yaw_rate)
+    margin = 1.0 - lat / (c.rollover_threshold_g * G)
+    ok = ((acc >= c.lon_accel_min) & (acc <= c.lon_accel_max) & (lat <= c.lat_accel_max)
+          & (np.abs(jerk) <= c.lon_jerk_max) & (np.abs(yaw_rate) <= c.yaw_rate_max)
+          & (np.abs(yaw_acc) <= c.yaw_accel_max) & (margin >= c.rollover_margin_min))
+    return ok, lat, margin
+
+
+def _comfort(st, cfg: ScoreConfig) -> tuple[float, float, float]:
+    """C (every limit holds at every step), the peak |lateral acceleration| and the smallest margin."""
+    ok, lat, margin = comfort_steps(st, cfg)
+    return float(ok.all()), float(lat.max()), float(margin.min())
