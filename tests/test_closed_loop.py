@@ -221,8 +221,8 @@ def test_the_stage_drives_every_method_through_every_scenario_and_logs_each_driv
         log = read_log(root / "data/closed_loop/drives" / r["method"] / f"seed{r['seed']}"
                        / f"{r['scenario_id']}.mcap")
         assert log.metadata["closed_loop_policy"] == r["method"]
-        frames = round(float(log.metadata["duration_s"]) * 10)
-        assert len(log.pose_t) == len(log.camera_t["front_wide"]) == frames
+        logged = read_log(next((root / p.ingest.sources["test"]).rglob(f"{r['scenario_id']}.mcap")))
+        assert len(log.pose_t) == len(log.camera_t["front_wide"]) == len(logged.pose_t)  # every frame
     timing = metrics["timing"]
     assert timing["ticks"] == sum(r["ticks"] for r in rows) and timing["ticks_per_s"] > 0
     assert set(timing["cpu_s_by_phase"]) == set(PHASES) and timing["cpu_s_by_phase"]["encode"] > 0

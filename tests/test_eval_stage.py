@@ -264,6 +264,7 @@ def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeyp
     shutil.copytree(root / "data/eval", tmp_path / "data/eval")
     shutil.copytree(root / "data/sweep", tmp_path / "data/sweep")
     shutil.copytree(root / "data/score", tmp_path / "data/score")
+    shutil.copytree(root / "data/closed_loop", tmp_path / "data/closed_loop")
     (tmp_path / "data/eval/metrics.json").write_text(json.dumps(metrics))
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
     report = (tmp_path / "data/report/report.md").read_text()
@@ -314,6 +315,8 @@ def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_diff
     set_params(tmp_path, fvs={"alpha": 1.0}, eval={"workers": 1})
     out = run_stage(tmp_path, monkeypatch, mlflow_store, stages.eval.main)
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.score.main)
+    # the study's closed loop (of the alpha-1.0 models): the report needs it, this test reads none of it
+    shutil.copytree(root / "data/closed_loop", tmp_path / "data/closed_loop")
     run_stage(tmp_path, monkeypatch, mlflow_store, stages.report.main)
     proto = json.loads((tmp_path / "data/eval/metrics.json").read_text())["protocol"]
     steps = load_params(tmp_path / "params.yaml").expert.sample_steps
