@@ -51,7 +51,7 @@ from truckvla.world.road import to_road
 from truckvla.world.scenarios import make_scenario
 from truckvla.world.simulate import DT, World
 from truckvla.world.traffic import EgoView
-from truckvla.world.types import Actor, Drive, ScenarioSpec
+from truckvla.world.types import Actor, Drive, Road, ScenarioSpec, StaticObject
 
 NOISE_STREAM = 0xC105ED  # keeps closed-loop noise apart from eval's, training's and validation's
 
@@ -134,13 +134,12 @@ class ExpertDriver(Planner):
         ahead = copy.copy(w.sim)
         ahead.driver, ahead.traffic = copy.deepcopy(self.driver), copy.deepcopy(w.sim.traffic)
         ahead.ego = copy.copy(w.ego_state())
-        road = w.scn.road
-        poses = np.zeros((N_FUTURE, 3))
+        s, d, yaw = np.zeros((3, N_FUTURE))
         for k in range(N_FUTURE):
             ahead.expert_step(obs.t0 + k * DT)
-            x, y, _ = road.to_world(ahead.ego.s, ahead.ego.d)
-            poses[k] = (x, y, ahead.ego.yaw)
-        return to_frame(poses, w.state[:3])
+            s[k], d[k], yaw[k] = ahead.ego.s, ahead.ego.d, ahead.ego.yaw
+        x, y, _ = w.scn.road.to_world(s, d)
+        return to_frame(np.stack([x, y, yaw], 1), w.state[:3])
 
     def view(self, t: float, world: ClosedLoopWorld) -> EgoView:
         e, traffic = world.ego_state(), world.sim.traffic
@@ -246,8 +245,8 @@ class ClosedLoopDrive:
     t: np.ndarray  # (n,) seconds
     state: np.ndarray  # (n, 7) the ego, truckvla.scoring.tracker.STATE
     actors: tuple[Actor, ...]  # the scenario's scripted actors, then the traffic, with their poses
-    statics: tuple
-    road: object
+    statics: tuple[StaticObject, ...]
+    road: Road
     images: dict[str, list[bytes]]  # camera -> JPEG per frame (empty lists when not rendered)
     observations: list[Observation]  # one per replanning tick
     plans: np.ndarray  # (ticks, 64, 3) the plans in the world frame
