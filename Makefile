@@ -20,17 +20,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/dvc config --local core.analytics false
 	touch $(STAMP)
 
-JOBS ?= 2  # sweep members run side by side, one torch thread each (dvc repro alone runs them in turn)
 DVC := env PATH="$(abspath $(BIN)):$$PATH" $(abspath $(BIN))/dvc
 
 study: $(STAMP)
 	@# the logs accepted by retraining (data/retrain.dvc): from the DVC remote, or none yet
 	$(DVC) pull --quiet data/retrain.dvc 2>/dev/null || mkdir -p data/retrain
-	$(DVC) repro eval
-	$(DVC) stage list --name-only | grep '^sweep@' | \
-	  xargs -P $(JOBS) -n 1 $(DVC) --wait-for-lock repro --single-item --quiet
-	$(DVC) repro
-	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.registry
+	@# the study flow (pipeline/flows.py): a `dvc repro --single-item` per stage, the sweep's members
+	@# beside the SFT -> FVS -> eval chain; it records the study in MLflow and registers its FVS policy
+	env PATH="$(abspath $(BIN)):$$PATH" PREFECT_SERVER_ANALYTICS_ENABLED=false \
+	  PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=120 $(BIN)/python -m pipeline.flows study
 	@echo "Report: data/report/report.md (tables, Table III Truck-PDMS, figures and the paper-vs-this-run claims); make results writes docs/results.md from it."
 	@echo "MLflow UI: $(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath .)/mlflow.db --host 127.0.0.1"
 

@@ -106,7 +106,7 @@ expert:                  # the flow-matching action expert (sized by bench/train
 base:                    # the car-pretrained expert ("off-the-shelf" model)
   corpus: car
   train:
-    steps: 2000          # trained once for the whole study: long enough to be a converged car model
+    steps: 4000          # trained once for the whole study; car val still falls to 4,000 (docs/experiments.md s. 7)
     batch_size: 32
     lr: 1.0e-3
     weight_decay: 0.01
@@ -121,7 +121,7 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
     ema_decay: 0.995     # validate and keep an exponential moving average of the weights
     seed: 1
     val_seed: 12345
-    threads: 1           # robust on a shared 2-core machine (see README "Stage I"); 0 = every core
+    threads: 2           # nothing else can run beside base (every later stage needs it); 0 = every core
 
 sft:                     # Targeted / General / General->Targeted truck SFT, all from Base
   train:                 # the common update budget: every SFT and sweep run uses exactly this
@@ -293,6 +293,7 @@ profiles:                # every profile lists every section ({} = no override):
         val_max_windows: 0
         val_samples: 4
         checkpoint_every: 50
+        threads: 1
     sft:
       train:
         steps: 100

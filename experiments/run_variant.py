@@ -1,7 +1,8 @@
 """One training run of an expert variant on the default workspace (issue 12's experiments).
 
     python experiments/run_variant.py NAME --corpus car --steps 1000 [--init data/...] \
-        [--set prior=turn_rate flow_scale=fitted ego_input=true] [--train ema_decay=0.999 lr=1e-3]
+        [--set prior=turn_rate flow_scale=fitted ego_input=true] [--train ema_decay=0.999 lr=1e-3] \
+        [--v0-weights 30 10]
 
 Writes experiments/results/NAME.json: the validation curve, the selected step, CTRV on the same
 windows; also on the targeted val split for Base-like runs.
@@ -45,6 +46,38 @@ def ctrv_ade(ws) -> float:
 TEMPS = (1.0, 0.5, 0.25, 0.0)
 
 
+def set_v0_weights(w2: float, w3: float) -> None:
+    """Override estimate_v0's 2nd/3rd-difference weights for this process (section 7's runs)."""
+    import truckvla.actions as actions
+    actions._HIST_SPEED_W2, actions._HIST_SPEED_W3 = w2, w3
+    actions._fixed.cache_clear()
+
+
+class HistoryRecomputed:
+    """The cached contexts with their history span rebuilt by history_tokens, whose t0 speed is
+    estimate_v0's: what the embed stage would cache under the overridden weights."""
+
+    def __init__(self, inputs):
+        self.base, self.history = inputs.cache, {}
+        for corpus, sides in inputs.manifest["corpora"].items():
+            for side in sides:
+                ws = split_windows(inputs, corpus, side)
+                self.history.update(zip(ws.window_ids, ws.history, strict=True))
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def __contains__(self, window_id) -> bool:
+        return window_id in self.base
+
+    def get(self, window_ids, *args, **kwargs):
+        from truckvla.backbones import history_tokens
+        ctx = self.base.get(window_ids, *args, **kwargs).clone()
+        history = torch.stack([self.history[i] for i in window_ids])
+        ctx[:, -16:] = history_tokens(history, self.base.dim).to(ctx.dtype)
+        return ctx
+
+
 @torch.no_grad()
 def temperature_ade(expert, ws, cache, seed, gamma, samples=4):
     """Val ADE / lateral / longitudinal (scenario-equal, m) of `samples` rollouts from noise x gamma."""
@@ -75,9 +108,16 @@ def main() -> None:
     ap.add_argument("--train", nargs="*", help="TrainConfig overrides")
     ap.add_argument("--base-train", action="store_true", help="start from base.train (else sft.train)")
     ap.add_argument("--zero-images", action="store_true", help="evaluate with the 64 image tokens zeroed")
+    ap.add_argument("--v0-weights", nargs=2, type=float, metavar=("W2", "W3"),
+                    help="estimate_v0's speed-fit penalties (truckvla.actions); the cached history span "
+                         "is recomputed with them")
     a = ap.parse_args()
     p = params()
+    if a.v0_weights:
+        set_v0_weights(*a.v0_weights)
     inputs = load_inputs()
+    if a.v0_weights:
+        inputs.cache = HistoryRecomputed(inputs)
     ecfg = replace(p.expert, **_kv(a.set))
     tcfg = p.base.train if a.base_train or a.init is None else p.sft.train
     tcfg = replace(tcfg, **{"steps": a.steps, "val_every": max(a.steps // 10, 1),
@@ -105,6 +145,7 @@ def main() -> None:
         "init": a.init, "best_step": res.best_step, "best_val": res.best_val, "history": res.history,
         "ctrv_val": ctrv_ade(val), "truck_val": truck_val, "ctrv_truck_val": ctrv_ade(truck),
         "wall_s": round(time.perf_counter() - t0, 1), "n_params": expert.n_params(),
+        "v0_weights": a.v0_weights,
     }
     out["temperature"] = {str(g): temperature_ade(expert, val, inputs.cache, tcfg.val_seed, g) for g in TEMPS}
     out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)

@@ -342,12 +342,14 @@ def test_estimate_v0_exact_cases():
         assert abs(float(estimate_v0(history)) - v_true) < 2e-3, case
     history, _ = _window(*CASES["standstill"]())
     assert abs(float(estimate_v0(history))) < 1e-9
-    # changing speed inside the history: accelerating from 0.5 m/s, braking onset 0.7 s before t0
+    # Changing acceleration inside the history: the near-constant-acceleration fit lags (the price of
+    # its noise rejection, truckvla.actions), by a bounded amount. Accelerating from 0.5 m/s:
     history, _ = _window(*CASES["accel_from_low_speed"]())
     v_true = _accel_from_low_speed(_fine_time())[round(-T_START / FINE)]  # speed at t0
-    assert abs(float(estimate_v0(history)) - v_true) < 0.1
+    assert abs(float(estimate_v0(history)) - v_true) < 0.25
+    # a 2 m/s^2 braking onset 0.7 s before t0 reads high, never low:
     history, _ = _window(*_bicycle(lambda t: 20 - 2 * np.clip(t + 0.7, 0, None), lambda t: 0.0))
-    assert abs(float(estimate_v0(history)) - 18.6) < 0.1
+    assert 0.0 < float(estimate_v0(history)) - 18.6 < 0.4
 
 
 @pytest.mark.parametrize("case,v_true", [("straight_25mps", 25.0), ("standstill", 0.0)])
@@ -355,14 +357,15 @@ def test_estimate_v0_robust_to_pose_noise(case, v_true):
     history, _ = _window(*CASES[case]())
     gen = torch.Generator().manual_seed(0)
     noisy = history.expand(512, N_HISTORY, 3).clone()
-    noisy[..., :2] += 0.02 * torch.randn(512, N_HISTORY, 2, generator=gen, dtype=torch.float64)  # 2 cm
+    # 7 cm: the along-track noise of the default logs' 3 ms stamp jitter at 25 m/s
+    noisy[..., :2] += 0.07 * torch.randn(512, N_HISTORY, 2, generator=gen, dtype=torch.float64)
     noisy[..., 2] += 0.003 * torch.randn(512, N_HISTORY, generator=gen, dtype=torch.float64)
     v0 = estimate_v0(noisy)
     err = v0 - v_true
-    print(f"estimate_v0 {case} 2 cm noise: bias={float(err.mean()):+.4f} std={float(err.std()):.4f} m/s")
+    print(f"estimate_v0 {case} 7 cm noise: bias={float(err.mean()):+.4f} std={float(err.std()):.4f} m/s")
     assert abs(float(err.mean())) < 0.03
-    assert float(err.std()) < 0.15
-    assert float(err.abs().max()) < 0.6
+    assert float(err.std()) < 0.2
+    assert float(err.abs().max()) < 0.7
 
 
 # ----------------------------------------------------------------------------------------------

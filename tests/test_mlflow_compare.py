@@ -5,7 +5,7 @@ has its own sqlite store, `<copy>/mlflow.db`):
 * a real `mlflow server` on a loopback port: every model of the catalog has a run whose
   `selected/*` are its metrics.json selection and whose `test/*` are data/eval/metrics.json; CTRV has
   a run; the sweep's parent carries the data-sweep figure and its members their test ADE;
-* `python -m pipeline.registry` (what `make study` runs after `dvc repro`) registers the policy, and
+* `python -m pipeline.registry` (what to run after a plain `dvc repro`) registers the policy, and
   `mlflow.pyfunc.load_model("models:/truckvla-fvs@champion")` predicts the eval stage's rollouts;
 * `mlflow models serve` on a loopback port answers `/invocations` with the same trajectory;
 * `python -m pipeline.backfill` (on a copy) updates runs and makes none; `python -m pipeline.screenshot`

@@ -35,9 +35,15 @@ heading 0 and speed v0::
    (toward 0): there is no division, hence no blow-up at standstill.
 
 ``estimate_v0`` is step 2 over the 16 history poses with no speed fixed and a free position offset,
-read at t0. Its 2nd/3rd-difference penalties are stronger: 2 cm of white pose noise gives ~0.1 m/s
-standard deviation, at the price of a few cm/s of lag when the acceleration changes inside the
-history. T absorbs a v0 error in its first accelerations, so D(T(Y, v0), v0) stays close to Y either way.
+read at t0. Its 2nd-difference penalty is strong, so the fit is close to constant acceleration over
+the 1.5 s: logged poses carry several centimetres of along-track noise (a 3 ms stamp jitter is 8 cm at
+highway speed), and every m/s of v0 error is a velocity error a sampled plan carries over its whole
+horizon. T absorbs a v0 error in its first accelerations, so D(T(Y, v0), v0) stays close to Y either
+way, but those accelerations are then noise the expert cannot predict. Measured on the default car
+corpus against a two-sided cubic fit over t0 +- 1 s: 0.355 m/s std of error at the old weight 30, 0.188
+at 1000 (the minimum of a sweep from 30 to 1e6); the price is lag when the acceleration changes
+inside the history (a 2 m/s^2 braking onset 0.7 s before t0 reads 0.38 m/s high), which, unlike the
+noise, the expert can learn to correct from the same history (docs/experiments.md, section 7).
 
 The fixed matrices (penalties, trapezoid weights, the two constant smoothers) are built once per
 device and cached; the per-trajectory systems are solved batched with a Cholesky factorization.
@@ -107,7 +113,7 @@ NATIVE_NORM = ActionNorm()
 # (a - dv/dt)^2 for acceleration, (k s - dth)^2 for curvature.
 _YAW_W3, _YAW_RIDGE = 1.0, 1e-8
 _SPEED_W3, _SPEED_RIDGE = 300.0, 1e-8
-_HIST_SPEED_W2, _HIST_SPEED_W3, _HIST_SPEED_RIDGE = 30.0, 10.0, 1e-8
+_HIST_SPEED_W2, _HIST_SPEED_W3, _HIST_SPEED_RIDGE = 1000.0, 10.0, 1e-8
 _HIST_YAW_W3 = 1.0
 _ACCEL_W2, _ACCEL_RIDGE = 1.0, 1e-8
 _CURV_W1, _CURV_W2, _CURV_RIDGE = 1e-4, 10.0, 1e-4
