@@ -23,8 +23,10 @@ $(STAMP): pyproject.toml
 DVC := env PATH="$(abspath $(BIN)):$$PATH" $(abspath $(BIN))/dvc
 
 study: $(STAMP)
-	@# the logs accepted by retraining (data/retrain.dvc): from the DVC remote, or none yet
-	$(DVC) pull --quiet data/retrain.dvc 2>/dev/null || mkdir -p data/retrain
+	@# the logs accepted by retraining (data/retrain.dvc): from the DVC remote, or none yet (the empty
+	@# directory is committed to the DVC cache, else `dvc status`, and so `make results`, finds it missing)
+	$(DVC) pull --quiet data/retrain.dvc 2>/dev/null || \
+	  { mkdir -p data/retrain && $(DVC) commit --force --quiet data/retrain.dvc; }
 	@# the study flow (pipeline/flows.py): a `dvc repro --single-item` per stage, the sweep's members
 	@# beside the SFT -> FVS -> eval chain; it records the study in MLflow and registers its FVS policy
 	env PATH="$(abspath $(BIN)):$$PATH" PREFECT_SERVER_ANALYTICS_ENABLED=false \
