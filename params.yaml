@@ -306,10 +306,10 @@ profiles:                # every profile lists every section ({} = no override):
     fvs:
       eta_max_windows: 0
       train:
-        steps: 24
+        steps: 48
         batch_size: 16
         warmup_steps: 3
-        val_every: 12
+        val_every: 24
         val_max_windows: 0
         val_samples: 4
     eval:
