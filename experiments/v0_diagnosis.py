@@ -27,19 +27,11 @@ from truckvla import actions  # noqa: E402
 from truckvla.actions import actions_to_trajectory, estimate_v0, trajectory_to_actions  # noqa: E402
 from truckvla.baselines import ctrv_predict  # noqa: E402
 from truckvla.flow import best_of  # noqa: E402
-from truckvla.metrics import ade, scenario_equal_mean  # noqa: E402
+from truckvla.metrics import ade, lateral_longitudinal_ade, scenario_equal_mean  # noqa: E402
 
 MODELS_ON_THEIR_VAL = (("base", "car"), ("sft-targeted", "targeted"), ("sft-general", "general"))
 SEED = 12345
 W2_SWEEP = (30, 100, 300, 1000, 3000, 10000)
-
-
-def lon_lat(pred, gt):
-    """Mean absolute longitudinal and lateral error along the logged heading, per trajectory."""
-    err, yaw = pred[..., :2] - gt[..., :2], gt[..., 2]
-    lon = (err[..., 0] * yaw.cos() + err[..., 1] * yaw.sin()).abs().mean(-1)
-    lat = (-err[..., 0] * yaw.sin() + err[..., 1] * yaw.cos()).abs().mean(-1)
-    return lon, lat
 
 
 @torch.no_grad()
@@ -60,8 +52,8 @@ def calibration(inputs, samples: int) -> None:
         half = samples // 2
         t = torch.arange(16, dtype=torch.float64) * 0.1
         ctrv = ade(ctrv_predict(ws.history.double(), t.expand(len(ws), 16)).float(), gt)
-        lon_s, lat_s = lon_lat(pred, each)
-        lon_m, lat_m = lon_lat(pred.mean(1), gt)
+        lat_s, lon_s = lateral_longitudinal_ade(pred, each)
+        lat_m, lon_m = lateral_longitudinal_ade(pred.mean(1), gt)
         cells = [scenario_equal_mean(v, ids) for v in (
             ctrv, ade(pred, each).mean(1), ade(pred[:, :half], pred[:, half:]).mean(1),
             ade(pred.mean(1), gt), ade(det, gt))]
