@@ -1,8 +1,8 @@
 """Embed throughput of the default backbone (EfficientNet-Lite0): images/s, windows/s, cache bytes/window.
 
 1. The backbone alone on decoded images, per CPU route: the package's eager network (NCHW and
-   channels_last, small and large batches), the BN-folded network the stage uses, one process with
-   1 or 2 torch threads.
+   channels_last, small and large batches), the BN-folded network in torch and compiled by OpenVINO
+   (embed.runtime), one process with 1 or 2 threads.
 2. The embed stage end to end (read + JPEG decode + encode + fp16 shards), its default pool of one
    single-thread worker per core, then a re-run with nothing new (must make zero backbone calls).
 3. The cache: bytes on disk per window, and ContextCache random-batch reads.
@@ -101,36 +101,43 @@ def rate(fn, n_items: int, seconds: float = 4.0) -> str:
 
 def backbone_routes(images: np.ndarray, history: np.ndarray) -> None:
     """images uint8 [8, 16, H, W, 3]: 8 windows."""
-    backbone = build_backbone(load_params(REPO / "params.yaml").embed)
+    cfg = load_params(REPO / "params.yaml").embed
 
     def normalized(x: np.ndarray) -> torch.Tensor:  # NHWC uint8 -> NCHW view, channels_last in memory
         return ((torch.from_numpy(x).float() - MEAN) / STD).permute(0, 3, 1, 2)
 
     x16, x128 = normalized(images[0]), normalized(images.reshape(-1, *images.shape[2:]))
-    net = load_lite0(backbone.input_size)
-    net_cl = load_lite0(backbone.input_size).to(memory_format=torch.channels_last)
-    routes = [
-        ("package eager, NCHW, 16 images/forward", lambda: net.extract_features(x16.contiguous()), 16),
-        ("package eager, NCHW, 128 images/forward", lambda: net.extract_features(x128.contiguous()), 128),
-        ("package eager, channels_last, 16/forward", lambda: net_cl.extract_features(x16), 16),
-        ("package eager, channels_last, 128/forward", lambda: net_cl.extract_features(x128), 128),
-        ("BN folded, channels_last, 16/forward", lambda: backbone.features(x16), 16),
-        ("BN folded, channels_last, 128/forward", lambda: backbone.features(x128), 128),
-        ("encode(), 8 windows (BN folded, 16/forward)", lambda: backbone.encode(images, history), 128),
-    ]
+    net = load_lite0((cfg.input_height, cfg.input_width))
+    net_cl = load_lite0((cfg.input_height, cfg.input_width)).to(memory_format=torch.channels_last)
+
+    def routes():  # built per thread count: OpenVINO fixes its threads when it compiles
+        on = {r: build_backbone(dataclasses.replace(cfg, runtime=r)) for r in ("torch", "openvino")}
+        return [
+            ("package eager, NCHW, 16 images/forward", lambda: net.extract_features(x16.contiguous()), 16),
+            ("package eager, NCHW, 128 images/forward", lambda: net.extract_features(x128.contiguous()), 128),
+            ("package eager, channels_last, 16/forward", lambda: net_cl.extract_features(x16), 16),
+            ("package eager, channels_last, 128/forward", lambda: net_cl.extract_features(x128), 128),
+            ("BN folded, torch, 16/forward", lambda: on["torch"].features(x16), 16),
+            ("BN folded, torch, 128/forward", lambda: on["torch"].features(x128), 128),
+            ("BN folded, OpenVINO, 16/forward", lambda: on["openvino"].features(x16), 16),
+            ("BN folded, OpenVINO, 128/forward", lambda: on["openvino"].features(x128), 128),
+            ("encode(), 8 windows, torch", lambda: on["torch"].encode(images, history), 128),
+            ("encode(), 8 windows, OpenVINO", lambda: on["openvino"].encode(images, history), 128),
+        ]
+
     print(f"backbone alone (decoded images in memory) {'images/s':>41s}  /cpu-s")
     threads = torch.get_num_threads()
     with torch.inference_mode():
         for n_threads in (1, 2):
             torch.set_num_threads(n_threads)
-            for label, fn, n in routes:
+            for label, fn, n in routes():
                 print(f"  {n_threads} thread(s)  {label:44s} {rate(fn, n, 3.0)}")
         tune_malloc()  # what the stage's workers do (process-wide, so measured last)
         torch.set_num_threads(1)
-        for label, fn, n in routes[-3:]:
-            print(f"  1 thread(s)  {label[:29] + ', malloc tuned':44s} {rate(fn, n, 3.0)}")
+        for label, fn, n in routes()[-2:]:
+            print(f"  1 thread(s)  {label + ', malloc tuned':44s} {rate(fn, n, 3.0)}")
     torch.set_num_threads(threads)
-    print("  (2 workers x 1 thread, the stage's default, is measured end to end below)")
+    print(f"  (the stage: embed.runtime {cfg.runtime}, 2 workers x 1 thread, measured end to end below)")
 
 
 class TreeRSS(threading.Thread):

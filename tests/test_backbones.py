@@ -28,6 +28,8 @@ from truckvla.backbones.efficientnet_lite import (
     MEAN,
     STD,
     EfficientNetLite0,
+    Lite0Features,
+    OpenVINOFeatures,
     load_lite0,
     orthogonal_projection,
     weights_digest,
@@ -72,9 +74,12 @@ def test_the_default_loads_the_packaged_imagenet_weights_frozen(backbone):
     assert set(BACKBONES) >= {"efficientnet_lite0"}
     net = load_lite0((96, 128))  # strict load: every tensor of the packaged file, no download
     assert net._fc.weight.shape == (1000, 1280)  # the ImageNet classifier came with the weights
-    assert list(backbone.features.parameters()) == []  # folded weights are buffers, nothing trainable
-    assert all(not b.requires_grad for b in backbone.features.buffers())
-    assert not backbone.features.training
+    assert isinstance(backbone.features, OpenVINOFeatures)  # embed.runtime's default on a CPU
+    network = backbone.features.net
+    assert isinstance(network, Lite0Features)
+    assert list(network.parameters()) == []  # folded weights are buffers, nothing trainable
+    assert all(not b.requires_grad for b in network.buffers())
+    assert not network.training
     assert len(weights_digest()) == 16
 
 
@@ -87,6 +92,21 @@ def test_bn_folding_reproduces_the_package_network(backbone, drive_images):
         folded = backbone.features(x)
     assert folded.shape == (4, 1280, 3, 4)
     assert torch.allclose(folded, reference, atol=2e-4), (folded - reference).abs().max()
+
+
+def test_the_openvino_runtime_computes_the_torch_features(backbone, drive_images):
+    """The runtime is how, not what: same id, and on one thread (the stage's) the same tokens bit for bit
+    on this project's machines; the tolerance is for CPUs whose kernels round differently."""
+    windows, history, _ = drive_images
+    on_torch = EfficientNetLite0(**_kwargs(runtime="torch"))
+    assert isinstance(on_torch.features, Lite0Features)
+    assert on_torch.backbone_id == backbone.backbone_id
+    expected = on_torch.encode(windows, history)
+    got = backbone.encode(windows, history)
+    assert torch.allclose(got, expected, rtol=0, atol=1e-5), (got - expected).abs().max()
+    assert (got.half() == expected.half()).float().mean() > 0.999  # what the fp16 cache keeps
+    with pytest.raises(ValueError, match="runtime must be one of"):
+        EfficientNetLite0(**_kwargs(runtime="onnx"))
 
 
 def test_the_tf_lite_normalization_matches_the_weights_better_than_imagenet(drive_images):
@@ -233,6 +253,7 @@ def test_bad_inputs_are_refused_and_not_counted(backbone, drive_images):
     ("grid", 5, "embed.grid: must be in 1..4"),
     ("shard_windows", 0, "embed.shard_windows: must be > 0"),
     ("backbone", 3, "embed.backbone: expected str"),
+    ("runtime", "onnx", "embed.runtime: must be openvino or torch, got 'onnx'"),
 ])
 def test_bad_embed_params_are_refused_with_their_key(key, value, message):
     raw = yaml.safe_load((REPO / "params.yaml").read_text())

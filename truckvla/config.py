@@ -263,6 +263,7 @@ class EmbedConfig:
     shard_windows: int  # windows per safetensors shard of the cache
     workers: int  # processes, each with one torch thread; 0 = one per CPU core
     online: bool = False  # run even a cacheable backbone inside training/eval (truckvla.cache.OnlineContext)
+    runtime: str = "openvino"  # the backbone's CPU route: openvino | torch (same features, not in the id)
 
     def __post_init__(self):
         for name in ("grid", "dim", "input_height", "input_width", "batch_windows", "shard_windows"):
@@ -272,6 +273,8 @@ class EmbedConfig:
             raise ValueError(f"grid: must be in 1..4 (16 x grid^2 image tokens), got {self.grid}")
         if self.dim % 32 or self.dim < 64:
             raise ValueError(f"dim: must be a multiple of 32 and >= 64, got {self.dim}")
+        if self.runtime not in ("openvino", "torch"):
+            raise ValueError(f"runtime: must be openvino or torch, got {self.runtime!r}")
 
 
 @dataclass(frozen=True)

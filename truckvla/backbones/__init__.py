@@ -28,7 +28,7 @@ def _efficientnet_lite0(cfg: EmbedConfig) -> FrozenBackbone:
     from truckvla.backbones.efficientnet_lite import EfficientNetLite0
 
     return EfficientNetLite0(grid=cfg.grid, dim=cfg.dim, seed=cfg.seed,
-                             input_size=(cfg.input_height, cfg.input_width))
+                             input_size=(cfg.input_height, cfg.input_width), runtime=cfg.runtime)
 
 
 BACKBONES: dict[str, Callable[[EmbedConfig], FrozenBackbone]] = {
