@@ -103,11 +103,12 @@ expert:                  # the flow-matching action expert (sized by bench/train
   prior: turn_rate       # noise centred on the history's constant-turn-rate plan (none: N(0, I))
   flow_scale: fitted     # per-waypoint noise scale = std of (x* - prior) on the Base corpus (unit: 1)
   ego_input: true        # history poses feed every action token directly, not only via attention
+  chunk: 4               # waypoints per action token: 16 tokens, ~3x cheaper steps (docs/experiments.md s. 8)
 
 base:                    # the car-pretrained expert ("off-the-shelf" model)
   corpus: car
   train:
-    steps: 4000          # trained once for the whole study; car val still falls to 4,000 (docs/experiments.md s. 7)
+    steps: 8000          # trained once for the whole study; the curve (docs/experiments.md s. 8)
     batch_size: 32
     lr: 1.0e-3
     weight_decay: 0.01
@@ -126,9 +127,9 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
 
 sft:                     # Targeted / General / General->Targeted truck SFT, all from Base
   train:                 # the common update budget: every SFT and sweep run uses exactly this
-    steps: 300
+    steps: 600
     batch_size: 32
-    lr: 5.0e-4
+    lr: 1.0e-3
     weight_decay: 0.01
     warmup_steps: 20
     min_lr_ratio: 0.05

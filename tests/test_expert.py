@@ -48,6 +48,24 @@ def test_velocity_and_hidden_state_shapes():
     assert e(x, tau, inputs(m=5)[2]).velocity.shape == (3, 64, 2)
 
 
+def test_chunked_action_tokens_keep_the_waypoint_interface():
+    """chunk waypoints per token: 64 / chunk tokens inside, the same [N, 64, 2] velocity outside, each
+    token's hidden state for its waypoints, and a waypoint's velocity is its own token's output."""
+    cfg = ExpertConfig(**{**CFG.__dict__, "chunk": 4})
+    e = expert(cfg)
+    assert e.n_tokens == 16 and e.pos.shape == (16, CFG.d_model)
+    x, tau, z = inputs()
+    out = e(x, tau, z, return_hidden=True)
+    assert out.velocity.shape == (3, 64, 2) and out.hidden.shape == (3, 64, CFG.d_model)
+    assert torch.equal(out.hidden[:, 0:4], out.hidden[:, :1].expand(3, 4, -1))  # token 0: waypoints 0-3
+    assert not torch.equal(out.hidden[:, 3], out.hidden[:, 4])
+    expected = e.out_proj(out.hidden[:, ::4]).reshape(3, 64, 2) * e.flow_scale
+    assert torch.allclose(out.velocity, expected, atol=1e-6)
+    assert e.flops_per_sample(M) < expert().flops_per_sample(M) / 2
+    with pytest.raises(ValueError, match="chunk: must divide the horizon of 64 waypoints, got 5"):
+        ActionExpert(ExpertConfig(**{**CFG.__dict__, "chunk": 5}), C)
+
+
 def test_velocity_depends_on_state_flow_time_and_context():
     e = expert()
     x, tau, z = inputs()

@@ -177,7 +177,7 @@ class SplitConfig:
 class ExpertConfig:
     """The flow-matching action expert (truckvla.expert); a checkpoint records it and refuses others."""
 
-    d_model: int  # width of the 64 per-waypoint action tokens
+    d_model: int  # width of the action tokens (64 / chunk of them)
     n_layers: int  # blocks of self-attention (action tokens), cross-attention (context), MLP
     n_heads: int  # attention heads; must divide d_model
     ffn_mult: int  # MLP hidden width = ffn_mult * d_model
@@ -186,9 +186,10 @@ class ExpertConfig:
     prior: Literal["none", "turn_rate"] = "none"  # centre of the flow's noise (truckvla.expert, "Flow space")
     flow_scale: Literal["unit", "fitted"] = "unit"  # per-waypoint noise scale, fitted on the Base corpus
     ego_input: bool = False  # the 16 history poses also enter every action token (not only via attention)
+    chunk: int = 1  # waypoints per action token (64 / chunk tokens); it must divide the 64
 
     def __post_init__(self):
-        for name in ("d_model", "n_layers", "n_heads", "ffn_mult", "n_fourier", "sample_steps"):
+        for name in ("d_model", "n_layers", "n_heads", "ffn_mult", "n_fourier", "sample_steps", "chunk"):
             _positive(name, getattr(self, name))
         if self.d_model % self.n_heads:
             raise ValueError(f"n_heads: must divide d_model={self.d_model}, got {self.n_heads}")

@@ -1,4 +1,4 @@
-"""The flow-matching action expert: a small transformer over 64 per-waypoint action tokens.
+"""The flow-matching action expert: a small transformer over the 64 waypoints' action tokens.
 
 Inputs and outputs
 ------------------
@@ -8,7 +8,7 @@ Inputs and outputs
   e.g. image and ego-history tokens from the embed cache), or a :class:`ContextMemory` made from
   them once by :meth:`ActionExpert.encode_context` and reused over all Euler steps;
 * output: the flow velocity ``v`` ``[N, 64, 2]`` and, on request, the final hidden states ``h``
-  ``[N, 64, d_model]`` (what FVS and the final-action residual condition on).
+  ``[N, 64, d_model]`` per waypoint (what FVS and the final-action residual condition on).
 
 ``N`` may be a multiple ``G`` of the context batch ``B``: rows ``b*G .. b*G+G-1`` of ``x`` are ``G``
 candidates for window ``b`` (best-of-16 sampling). The context is then *logically* repeated G
@@ -18,15 +18,20 @@ result because every query attends independently.
 
 Architecture (like Alpamayo's action expert, scaled to a CPU)
 ------------------------------------------------------------
-* in-projection, per waypoint i: Fourier features ``[s, sin(w_j s), cos(w_j s)]`` of its normalized
-  acceleration, curvature and the flow time tau, concatenated, through a 2-layer MLP to ``d_model``,
-  plus a learned per-waypoint position embedding;
+* action tokens (ExpertConfig ``chunk``): each of the 64 / chunk tokens holds ``chunk`` consecutive
+  waypoints (default 4: 16 tokens of 0.4 s; chunk = 1 is a token per waypoint). A token's input is
+  the Fourier features ``[s, sin(w_j s), cos(w_j s)]`` of its waypoints' normalized acceleration and
+  curvature, then of the flow time tau, concatenated, through a 2-layer MLP to ``d_model``, plus a
+  learned per-token position embedding. Every matmul scales with the token count, so a step costs
+  about a third of the per-waypoint one (docs/experiments.md section 8);
 * trainable context projection: LayerNorm -> Linear(C -> d) -> LayerNorm over the cached tokens
   (the frozen backbone has no trainable weights; this is where the expert adapts to it);
-* ``n_layers`` pre-norm blocks: self-attention over the 64 action tokens, cross-attention to the
+* ``n_layers`` pre-norm blocks: self-attention over the action tokens, cross-attention to the
   projected context, a SiLU MLP of width ``ffn_mult * d``; each block's cross-attention keys/values
   are computed once per context (:class:`ContextMemory`), not once per Euler step;
-* final LayerNorm (its output is ``h``) and an out-projection to 2 per waypoint.
+* final LayerNorm and an out-projection to 2 per waypoint of the token; ``h`` is that LayerNorm's
+  output per waypoint (a token's state repeated for each of its waypoints), so FVS and the
+  final-action residual see [N, 64, d] whatever the chunk.
 
 FLOW SPACE (ExpertConfig ``prior``, ``flow_scale``, ``ego_input``)
 -----------------------------------------------------------------
@@ -176,13 +181,16 @@ class ActionExpert(nn.Module):
         time_freqs = math.pi * 2.0 ** torch.arange(cfg.n_fourier, dtype=torch.float32) / 2
         self.register_buffer("action_freqs", action_freqs, persistent=False)
         self.register_buffer("time_freqs", time_freqs, persistent=False)
-        n_feat = 3 * (1 + 2 * cfg.n_fourier)
+        if horizon % cfg.chunk:
+            raise ValueError(f"chunk: must divide the horizon of {horizon} waypoints, got {cfg.chunk}")
+        self.n_tokens = horizon // cfg.chunk
+        n_feat = (2 * cfg.chunk + 1) * (1 + 2 * cfg.n_fourier)
         self.in_proj = nn.Sequential(nn.Linear(n_feat, d), nn.SiLU(), nn.Linear(d, d))
-        self.pos = nn.Parameter(torch.randn(horizon, d) * 0.02)
+        self.pos = nn.Parameter(torch.randn(self.n_tokens, d) * 0.02)
         self.ctx_proj = nn.Sequential(nn.LayerNorm(context_dim), nn.Linear(context_dim, d), nn.LayerNorm(d))
         self.blocks = nn.ModuleList(_Block(d, cfg.n_heads, cfg.ffn_mult) for _ in range(cfg.n_layers))
         self.norm_out = nn.LayerNorm(d)
-        self.out_proj = nn.Linear(d, ACTION_DIM)
+        self.out_proj = nn.Linear(d, ACTION_DIM * cfg.chunk)
         # Ego features: the 16 decoded history poses (x, y, yaw, speed, scaled) and the prior curvature.
         self.ego_proj = (
             nn.Sequential(nn.Linear(N_HISTORY * 4 + 1, d), nn.SiLU(), nn.Linear(d, d))
@@ -205,9 +213,9 @@ class ActionExpert(nn.Module):
     def flops_per_sample(self, n_context: int) -> int:
         """Multiply-adds x 2 of one forward pass for one action sequence (matmuls and attention only),
         with the context projected once per sample (training: one velocity per context)."""
-        d, f, length, m = self.cfg.d_model, self.cfg.ffn_mult, self.horizon, n_context
-        n_feat = 3 * (1 + 2 * self.cfg.n_fourier)
-        per_token = n_feat * d + d * d + self.n_layers_macs(d, f, length, m) + d * ACTION_DIM
+        d, f, length, m = self.cfg.d_model, self.cfg.ffn_mult, self.n_tokens, n_context
+        n_feat = (2 * self.cfg.chunk + 1) * (1 + 2 * self.cfg.n_fourier)
+        per_token = n_feat * d + d * d + self.n_layers_macs(d, f, length, m) + d * ACTION_DIM * self.cfg.chunk
         context = m * self.context_dim * d + self.cfg.n_layers * m * 2 * d * d
         return 2 * (length * per_token + context)
 
@@ -265,11 +273,12 @@ class ActionExpert(nn.Module):
             raise ValueError(f"x batch {n} must be a multiple of the context batch {memory.batch}")
         tau = torch.as_tensor(tau, dtype=x.dtype, device=x.device).expand(n)
         y = (x - _per_candidate(memory.prior, n)) / self.flow_scale
-        feats = torch.cat(
+        freqs = self.action_freqs
+        waypoints = torch.cat((fourier_features(y[..., 0], freqs), fourier_features(y[..., 1], freqs)), -1)
+        feats = torch.cat(  # a token's features: its `chunk` waypoints', then the flow time's
             (
-                fourier_features(y[..., 0], self.action_freqs),
-                fourier_features(y[..., 1], self.action_freqs),
-                fourier_features(tau, self.time_freqs).unsqueeze(1).expand(n, self.horizon, -1),
+                waypoints.reshape(n, self.n_tokens, -1),
+                fourier_features(tau, self.time_freqs).unsqueeze(1).expand(n, self.n_tokens, -1),
             ),
             -1,
         )
@@ -279,7 +288,10 @@ class ActionExpert(nn.Module):
         for block, kv in zip(self.blocks, memory.kv, strict=True):
             hid = block(hid, kv)
         hid = self.norm_out(hid)
-        return ExpertOutput(self.out_proj(hid) * self.flow_scale, hid if return_hidden else None)
+        velocity = self.out_proj(hid).reshape(n, self.horizon, ACTION_DIM) * self.flow_scale
+        if not return_hidden:
+            return ExpertOutput(velocity, None)
+        return ExpertOutput(velocity, hid.repeat_interleave(self.cfg.chunk, 1) if self.cfg.chunk > 1 else hid)
 
 
 def _per_candidate(t: Tensor, n: int) -> Tensor:
