@@ -108,6 +108,8 @@ def main() -> None:
     if args.sizes:
         e = params.expert
         configs += [
+            dataclasses.replace(e, chunk=1),  # a token per waypoint (the chunk's speed-up)
+            dataclasses.replace(e, chunk=2),
             dataclasses.replace(e, n_layers=3),
             dataclasses.replace(e, n_layers=4),
             dataclasses.replace(e, d_model=96),
@@ -139,6 +141,7 @@ def main() -> None:
             chosen_share = gflops / peak
         print(
             f"{tag} d={cfg.d_model} layers={cfg.n_layers} heads={cfg.n_heads} ffn={cfg.ffn_mult}x "
+            f"chunk={cfg.chunk} "
             f"params={expert.n_params() / 1e6:.2f}M batch={b}: {1 / sec:6.2f} steps/s "
             f"{b / sec:6.0f} samples/s "
             f"{sec * 1e3:6.1f} ms/step {gflops:6.1f} GFLOP/s = {gflops / peak:5.1%} of peak; "

@@ -164,8 +164,10 @@ class OpenVINOFeatures:
 
     def _compile(self, x: Tensor):
         model = self.ov.convert_model(torch.export.export(self.net, (x,)))
-        # fp32 always: OpenVINO would otherwise run bf16 on CPUs that have it.
-        config = {"INFERENCE_NUM_THREADS": torch.get_num_threads(), "INFERENCE_PRECISION_HINT": "f32"}
+        # fp32 always: OpenVINO would otherwise run bf16 on CPUs that have it. No pinning: it pins every
+        # process's threads to the same first cores, so the stage's 1-thread workers would share one.
+        config = {"INFERENCE_NUM_THREADS": torch.get_num_threads(), "INFERENCE_PRECISION_HINT": "f32",
+                  "ENABLE_CPU_PINNING": False}
         return self.ov.Core().compile_model(model, "CPU", config)
 
     def __call__(self, x: Tensor) -> Tensor:
