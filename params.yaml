@@ -91,7 +91,7 @@ embed:                   # the frozen backbone and its context cache (see README
   shard_windows: 1024    # windows per safetensors shard
   workers: 0             # processes of one torch thread each; 0 = one per CPU core
   online: false          # true: no cache; training/eval run the backbone per batch (README "Backbones")
-  runtime: openvino      # on CPU: openvino (the same features as torch, ~2.3x faster; bench/embed.py) | torch
+  runtime: openvino      # on CPU: openvino (the same features as torch, ~1.8x faster; bench/embed.py) | torch
 
 expert:                  # the flow-matching action expert (sized by bench/train.py; see README)
   d_model: 128

@@ -10,7 +10,7 @@ has no parameters. It runs in eval mode under ``torch.inference_mode`` with chan
 
 CPU runtime (``runtime``, params ``embed.runtime``): "openvino" compiles that folded network with
 OpenVINO's CPU plugin for the fixed 16-image input at fp32 and the torch thread count; on this project's
-machines its features are bit-identical to torch's and it runs ~2.3x faster on one thread
+machines its features are bit-identical to torch's and it runs ~1.8x faster on one thread
 (bench/embed.py, tests/test_backbones.py). "torch" runs the network in torch. On a GPU it is always
 torch. The runtime is how, not what: it is not part of the backbone id.
 
