@@ -250,6 +250,9 @@ class SFTConfig:
     train: TrainConfig  # the common update budget of every SFT run (the sweep reuses it unchanged)
 
 
+BACKBONE_RUNTIMES = ("openvino", "torch")  # how a backbone runs on a CPU (truckvla.backbones)
+
+
 @dataclass(frozen=True)
 class EmbedConfig:
     """Stage `embed`: the frozen backbone (truckvla.backbones) and its context cache (truckvla.cache)."""
@@ -274,8 +277,8 @@ class EmbedConfig:
             raise ValueError(f"grid: must be in 1..4 (16 x grid^2 image tokens), got {self.grid}")
         if self.dim % 32 or self.dim < 64:
             raise ValueError(f"dim: must be a multiple of 32 and >= 64, got {self.dim}")
-        if self.runtime not in ("openvino", "torch"):
-            raise ValueError(f"runtime: must be openvino or torch, got {self.runtime!r}")
+        if self.runtime not in BACKBONE_RUNTIMES:
+            raise ValueError(f"runtime: must be {' or '.join(BACKBONE_RUNTIMES)}, got {self.runtime!r}")
 
 
 @dataclass(frozen=True)

@@ -63,13 +63,13 @@ from truckvla.backbones.base import (
     history_tokens,
     sinusoid,
 )
+from truckvla.config import BACKBONE_RUNTIMES
 
 FEATURES = 1280  # channels of the head's feature map
 MEAN, STD = 127.0, 128.0  # TF EfficientNet-Lite input normalization
 FEATURE_SCALE = 1.0  # projected features come out at ~1.2 RMS per channel on the synthetic driving images
 POSITION_BASE = 100.0  # sinusoid base of the camera/frame/cell embeddings
 LAYOUT_VERSION = 1  # bump when the token map changes without a config change
-RUNTIMES = ("openvino", "torch")
 
 
 def weights_path() -> Path:
@@ -202,9 +202,9 @@ class EfficientNetLite0(FrozenBackbone):
     packages = ("efficientnet-lite-pytorch", "efficientnet-lite0-pytorch-model")
 
     def __init__(self, grid: int = 2, dim: int = 128, seed: int = 0, input_size: tuple[int, int] = (96, 128),
-                 runtime: str = "torch"):
-        if runtime not in RUNTIMES:
-            raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+                 runtime: str = "openvino"):
+        if runtime not in BACKBONE_RUNTIMES:
+            raise ValueError(f"runtime must be one of {BACKBONE_RUNTIMES}, got {runtime!r}")
         if not 1 <= grid <= 4:
             raise ValueError(f"grid must be in 1..4, got {grid}")
         if dim % 32 or not 64 <= dim <= FEATURES:
