@@ -286,6 +286,7 @@ profiles:                # every profile lists every section ({} = no override):
     embed: {}
     expert:
       d_model: 64
+      chunk: 1           # a chunk-4 Base this small leaves 100 SFT updates nothing to gain (experiments.md s. 8)
     base:
       train:
         steps: 200
