@@ -24,7 +24,7 @@ from truckvla.config import load_params
 
 EXPERIMENT = "test-online-backbone"
 PARTS = ("data/windows", "data/splits", "data/cache", "data/models", "params.yaml")
-TOLERANCE_M = 1e-3  # the cache stores fp16 tokens; online ones are fp32
+TOLERANCE_M = 5e-3  # the cache stores fp16 tokens, online ones are fp32: mean FDEs differed by 1.2-1.6 mm
 TRAINED_TOLERANCE_M = 2e-2  # 100 training updates amplify that rounding a little
 MEMBER = ("targeted", "2", "0")
 
