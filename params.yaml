@@ -103,7 +103,7 @@ expert:                  # the flow-matching action expert (sized by bench/train
   prior: turn_rate       # noise centred on the history's constant-turn-rate plan (none: N(0, I))
   flow_scale: fitted     # per-waypoint noise scale = std of (x* - prior) on the Base corpus (unit: 1)
   ego_input: true        # history poses feed every action token directly, not only via attention
-  chunk: 4               # waypoints per action token: 16 tokens, ~3x cheaper steps (docs/experiments.md s. 8)
+  chunk: 4               # waypoints per action token: 16 tokens, ~2.5x cheaper steps (docs/experiments.md s. 8)
 
 base:                    # the car-pretrained expert ("off-the-shelf" model)
   corpus: car

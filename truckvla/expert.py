@@ -23,7 +23,7 @@ Architecture (like Alpamayo's action expert, scaled to a CPU)
   the Fourier features ``[s, sin(w_j s), cos(w_j s)]`` of its waypoints' normalized acceleration and
   curvature, then of the flow time tau, concatenated, through a 2-layer MLP to ``d_model``, plus a
   learned per-token position embedding. Every matmul scales with the token count, so a step costs
-  about a third of the per-waypoint one (docs/experiments.md section 8);
+  about 40 % of the per-waypoint one (docs/experiments.md section 8);
 * trainable context projection: LayerNorm -> Linear(C -> d) -> LayerNorm over the cached tokens
   (the frozen backbone has no trainable weights; this is where the expert adapts to it);
 * ``n_layers`` pre-norm blocks: self-attention over the action tokens, cross-attention to the
@@ -214,8 +214,8 @@ class ActionExpert(nn.Module):
         """Multiply-adds x 2 of one forward pass for one action sequence (matmuls and attention only),
         with the context projected once per sample (training: one velocity per context)."""
         d, f, length, m = self.cfg.d_model, self.cfg.ffn_mult, self.n_tokens, n_context
-        n_feat = (2 * self.cfg.chunk + 1) * (1 + 2 * self.cfg.n_fourier)
-        per_token = n_feat * d + d * d + self.n_layers_macs(d, f, length, m) + d * ACTION_DIM * self.cfg.chunk
+        n_in, n_out = self.in_proj[0].in_features, self.out_proj.out_features
+        per_token = n_in * d + d * d + self.n_layers_macs(d, f, length, m) + d * n_out
         context = m * self.context_dim * d + self.cfg.n_layers * m * 2 * d * d
         return 2 * (length * per_token + context)
 
