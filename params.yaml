@@ -108,7 +108,7 @@ expert:                  # the flow-matching action expert (sized by bench/train
 base:                    # the car-pretrained expert ("off-the-shelf" model)
   corpus: car
   train:
-    steps: 8000          # trained once for the whole study; the curve (docs/experiments.md s. 8)
+    steps: 16000         # trained once for the whole study; the curve (docs/experiments.md s. 9)
     batch_size: 32
     lr: 1.0e-3
     weight_decay: 0.01
@@ -116,10 +116,10 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
     min_lr_ratio: 0.05
     grad_clip: 1.0
     tau_schedule: beta
-    val_every: 250
+    val_every: 500
     val_max_windows: 0   # every car val window: selection on 100 was noise (docs/experiments.md)
     val_samples: 1
-    checkpoint_every: 250
+    checkpoint_every: 500
     ema_decay: 0.995     # validate and keep an exponential moving average of the weights
     seed: 1
     val_seed: 12345
@@ -136,6 +136,13 @@ sft:                     # Targeted / General / General->Targeted truck SFT, all
     grad_clip: 1.0
     tau_schedule: beta
     val_every: 50
+    val_early:           # also validate after these updates: the 2- and 10-scenario sweep members
+      - 5                # overfit within the first 50 (docs/experiments.md section 9)
+      - 10
+      - 15
+      - 20
+      - 30
+      - 40
     val_max_windows: 0
     val_samples: 2
     checkpoint_every: 50
@@ -175,7 +182,7 @@ fvs:                     # Stage II on the frozen sft-targeted expert: FVS and t
     warmup_steps: 10
     min_lr_ratio: 0.1
     grad_clip: 1.0
-    val_every: 80
+    val_every: 40        # 80 validated three times; FVS-MLP selected the first (docs/experiments.md section 9)
     val_max_windows: 100
     val_samples: 1
     seed: 3
@@ -303,6 +310,7 @@ profiles:                # every profile lists every section ({} = no override):
         batch_size: 16
         warmup_steps: 10
         val_every: 25
+        val_early: []
         val_max_windows: 0
         val_samples: 4
         checkpoint_every: 50

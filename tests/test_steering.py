@@ -326,11 +326,13 @@ def test_a_short_training_lowers_the_objective_and_saves_a_loadable_checkpoint(k
     e = expert()
     ws, ctx = windows(12)
     cfg = fvs_cfg()
+    cfg = replace(cfg, train=replace(cfg.train, val_early=(2,)))
     module = modules("mlp")[0 if kind == "fvs" else 1]
     logged = []
     ref = eta_reference(e, ws, ctx, cfg)
     result = train_steering(module, e, ws, ws, ctx, cfg, tmp_path / kind, reference=ref, progress=False,
                             log=lambda m, s: logged.append((s, m)))
+    assert [h["step"] for h in result.history] == [0, 2, 6, 12]  # val_early, val_every, the end
     probe = [h["probe/loss"] for h in result.history]
     assert probe[-1] < probe[0]
     assert result.history[-1]["ade@6.4s"] < result.history[0]["ade@6.4s"]

@@ -142,6 +142,15 @@ def test_training_lowers_the_loss_and_the_validation_ade_and_keeps_the_best_chec
     assert sum("val/ade@6.4s" in m for _, m in logged) == 5
 
 
+def test_val_early_adds_validations_before_the_first_val_every(task, tmp_path):
+    train, val, contexts = task
+    cfg = dataclasses.replace(TRAIN, steps=20, val_early=(3, 6))
+    result = train_expert(new_expert(), train, val, contexts, cfg, tmp_path / "out", progress=False)
+    assert [h["step"] for h in result.history] == [0, 3, 6, 10, 20]
+    with pytest.raises(ValueError, match=r"val_early: steps must lie in \(0, steps=20\), got \[0, 20\]"):
+        dataclasses.replace(TRAIN, steps=20, val_early=(0, 5, 20))
+
+
 def test_validation_is_deterministic_and_the_same_for_equal_weights(task):
     train, val, contexts = task
     a, b = new_expert(1), new_expert(1)

@@ -201,6 +201,12 @@ class ExpertConfig:
             raise ValueError(f"ego_input: must be true or false, got {self.ego_input!r}")
 
 
+def _check_val_early(steps_list: tuple[int, ...], steps: int) -> None:
+    bad = [s for s in steps_list if not 0 < s < steps]
+    if bad:
+        raise ValueError(f"val_early: steps must lie in (0, steps={steps}), got {bad}")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run of the expert (truckvla.training): optimizer, schedule, budget, validation."""
@@ -221,10 +227,12 @@ class TrainConfig:
     val_seed: int  # seed of the fixed validation noise (the same for every model: matched noise)
     threads: int  # torch CPU threads; 0 = one per core
     ema_decay: float = 0.0  # validate/keep an exponential moving average of the weights; 0 = off
+    val_early: tuple[int, ...] = ()  # also validate after these steps (selection inside a short curve)
 
     def __post_init__(self):
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay: must be in [0, 1), got {self.ema_decay}")
+        _check_val_early(self.val_early, self.steps)
         for name in ("steps", "batch_size", "lr", "val_every", "val_samples", "checkpoint_every"):
             _positive(name, getattr(self, name))
         for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
@@ -326,8 +334,10 @@ class SteerTrainConfig:
     seed: int  # step s's batch and noise come from (seed, s); the same for all four models
     val_seed: int  # seed of the fixed validation noise (matched across SFT, FVS and the residuals)
     threads: int  # torch CPU threads; 0 = one per core
+    val_early: tuple[int, ...] = ()
 
     def __post_init__(self):
+        _check_val_early(self.val_early, self.steps)
         for name in ("steps", "batch_size", "lr", "val_every", "val_samples"):
             _positive(name, getattr(self, name))
         for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):

@@ -16,11 +16,11 @@ the same data in the same order), then:
   one AdamW step (the shared optimizer of truckvla.training: decay on matrices only, warm-up + cosine,
   global-norm clipping).
 
-Validation (at step 0, every ``val_every`` steps and at the end) is the SFT validation's: ADE@6.4s,
-scenario-equal mean over ``val_samples`` rollouts per window from the *same* seeded noise
-truckvla.training.validate uses, so SFT, FVS and both residuals are compared on matched noise. The
-selected weights are those of the lowest validation ADE (ties: the earlier; step 0 is the untouched
-frozen SFT). Each validation also records, on a fixed probe batch of training windows with fixed
+Validation (at step 0, every ``val_every`` steps, at ``val_early`` and at the end) is the SFT
+validation's: ADE@6.4s, scenario-equal mean over ``val_samples`` rollouts per window from the *same*
+seeded noise truckvla.training.validate uses, so SFT, FVS and both residuals are compared on matched
+noise. The selected weights are those of the lowest validation ADE (ties: the earlier; step 0 is the
+untouched frozen SFT). Each validation also records, on a fixed probe batch of training windows with fixed
 noise, the objective and the steered ADE@6.4s: a noise-free view of whether training lowers them.
 """
 
@@ -73,6 +73,7 @@ from truckvla.training import (
     optimizer_step,
     step_generator,
     torch_threads,
+    validation_due,
 )
 
 Module = FlowVelocitySteering | FinalActionResidual
@@ -327,7 +328,7 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
                 log({"train/loss": result.losses[-1], "train/lr": lr,
                      "train/grad_norm": float(grad_norm),
                      **{f"train/{k}": v for k, v in scalars.items()}}, done)
-            if done % tc.val_every == 0 or done == tc.steps:
+            if validation_due(done, tc):
                 history.append(evaluate(done))
                 best.offer(module, done, history[-1])
                 bar.set_postfix(loss=f"{result.losses[-1]:.3f}", val_ade=f"{history[-1][VAL_METRIC]:.3f}")

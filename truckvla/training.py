@@ -9,9 +9,9 @@
 * validation: ADE@6.4s (scenario-equal mean, metres) of ``cfg.val_samples`` K-step Euler rollouts
   per window (errors averaged) from fixed seeded noise (``cfg.val_seed``: the same noise for every
   model, ``torch.randn(N, samples, 64, 2)`` in window order), decoded with D from the window's v0;
-  plus the flow-matching loss at fixed seeded (eps, tau). Run at step 0, every
-  ``val_every`` steps and at the end; the best checkpoint is the lowest validation ADE (ties: the
-  earlier), so selection never sees test data. With ``cfg.ema_decay > 0`` the validated and kept
+  plus the flow-matching loss at fixed seeded (eps, tau). Run at step 0, every ``val_every`` steps,
+  at the ``val_early`` steps and at the end; the best checkpoint is the lowest validation ADE (ties:
+  the earlier), so selection never sees test data. With ``cfg.ema_decay > 0`` the validated and kept
   weights are an exponential moving average of the trained ones;
 * checkpoints: ``work_dir/last.safetensors`` (weights, optimizer state, best weights so far) +
   ``last.json`` (step, losses, validation history, a fingerprint of config + data + init) every
@@ -46,7 +46,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from truckvla.actions import actions_to_trajectory
-from truckvla.config import TrainConfig
+from truckvla.config import SteerTrainConfig, TrainConfig
 from truckvla.datasets import WindowSet
 from truckvla.device import autocast, device_of, randn
 from truckvla.expert import ActionExpert, CheckpointError, check_state_fits, save_expert, state_fingerprint
@@ -294,6 +294,11 @@ class Preloaded(_View):
 
 
 # ------------------------------------------------------------------------------------------ the step
+
+
+def validation_due(done: int, cfg: TrainConfig | SteerTrainConfig) -> bool:
+    """Whether a run validates after `done` updates: every val_every, at val_early and at the end."""
+    return done % cfg.val_every == 0 or done == cfg.steps or done in cfg.val_early
 
 
 def apply_lr(opt: torch.optim.Optimizer, cfg: TrainConfig, step: int) -> float:
@@ -667,7 +672,7 @@ def _train(
                     },
                     done,
                 )
-            if done % cfg.val_every == 0 or done == cfg.steps:
+            if validation_due(done, cfg):
                 if ema is not None:
                     ema.swap()  # validate (and keep) the averaged weights
                 current = validate(expert, val, val_ctx, cfg.val_seed, cfg.val_samples)
