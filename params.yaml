@@ -137,7 +137,15 @@ sft:                     # Targeted / General / General->Targeted truck SFT, all
     tau_schedule: beta
     val_every: 50
     val_early:           # also validate after these updates: the 2- and 10-scenario sweep members
-      - 5                # overfit within the first 50 (docs/experiments.md section 9)
+      - 1                # can peak within the first 10, and with validations only at 5, 10, ... the
+      - 2                # best was the first (docs/experiments.md sections 9 and 10)
+      - 3
+      - 4
+      - 5
+      - 6
+      - 7
+      - 8
+      - 9
       - 10
       - 15
       - 20

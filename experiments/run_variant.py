@@ -53,6 +53,37 @@ def set_v0_weights(w2: float, w3: float) -> None:
     actions._fixed.cache_clear()
 
 
+def set_ema_warmup(offset: float) -> None:
+    """Override the EMA's warm-up decay (1 + n) / (10 + n) with (1 + n) / (offset + n) for this
+    process: its averaging window is about n / (offset - 1) updates, a fixed fraction of the run."""
+    import truckvla.training as training
+
+    def update(self, n_updates: int) -> None:
+        d = min(self.decay, (1 + n_updates) / (offset + n_updates))
+        with torch.no_grad():
+            for k, v in self.expert.state_dict().items():
+                if v.is_floating_point():
+                    self.state[k].lerp_(v, 1.0 - d)
+                else:
+                    self.state[k].copy_(v)
+
+    training._EMA.update = update
+
+
+@torch.no_grad()
+def refit_flow_scale(expert, train, cache, how: str) -> None:
+    """Section 10's experiment: the flow scale refit on the fine-tuning windows."""
+    before = expert.flow_scale.clone()
+    if how == "full":
+        expert.fit_flow_scale(train.actions, cache.get(list(train.window_ids)).float())
+    else:
+        residual = train.actions - expert.encode_context(cache.get(list(train.window_ids)).float()).prior
+        factor = (residual / before).square().mean((0, 1)).sqrt()
+        expert.flow_scale.copy_(before * factor)
+    ratio = expert.flow_scale / before
+    print(f"flow scale refit ({how}): mean ratio accel {ratio[:, 0].mean():.3f}, curvature {ratio[:, 1].mean():.3f}")
+
+
 class HistoryRecomputed:
     """The cached contexts with their history span rebuilt by history_tokens, whose t0 speed is
     estimate_v0's: what the embed stage would cache under the overridden weights."""
@@ -111,7 +142,16 @@ def main() -> None:
     ap.add_argument("--v0-weights", nargs=2, type=float, metavar=("W2", "W3"),
                     help="estimate_v0's speed-fit penalties (truckvla.actions); the cached history span "
                          "is recomputed with them")
+    ap.add_argument("--subset", nargs=2, type=int, metavar=("BUDGET", "DRAW"),
+                    help="train on a sweep member's scenarios: the split manifest's BUDGET subset, draw DRAW")
+    ap.add_argument("--refit-scale", choices=("full", "ratio"), default=None,
+                    help="refit the initialized expert's flow scale on the training windows: per waypoint "
+                         "(full) or one factor per action channel on the inherited shape (ratio)")
+    ap.add_argument("--ema-warmup", type=float, default=None,
+                    help="the EMA warm-up's offset (truckvla.training._EMA: 10)")
     a = ap.parse_args()
+    if a.ema_warmup:
+        set_ema_warmup(a.ema_warmup)
     p = params()
     if a.v0_weights:
         set_v0_weights(*a.v0_weights)
@@ -122,7 +162,8 @@ def main() -> None:
     tcfg = p.base.train if a.base_train or a.init is None else p.sft.train
     tcfg = replace(tcfg, **{"steps": a.steps, "val_every": max(a.steps // 10, 1),
                             "checkpoint_every": a.steps, **_kv(a.train)})
-    train = split_windows(inputs, a.corpus, "train")
+    scenarios = inputs.manifest["budgets"][a.corpus][str(a.subset[0])][a.subset[1]] if a.subset else None
+    train = split_windows(inputs, a.corpus, "train", scenario_ids=scenarios)
     val = split_windows(inputs, a.corpus, "val").spread(tcfg.val_max_windows)
     if a.init:
         expert, init = init_from(Path(a.init), ecfg, inputs.cache.dim, "an experiment run")
@@ -130,6 +171,8 @@ def main() -> None:
         expert, init = new_expert(ecfg, inputs.cache.dim, tcfg.seed), f"seed:{tcfg.seed}"
         if ecfg.flow_scale == "fitted":
             expert.fit_flow_scale(train.actions, inputs.cache.get(list(train.window_ids)))
+    if a.refit_scale:
+        refit_flow_scale(expert, train, inputs.cache, a.refit_scale)
     t0 = time.perf_counter()
     out_dir = Path("/tmp/exp/models") / a.name
     run = Tracker(p.profile, experiment=EXPERIMENT).start_run(
@@ -145,7 +188,7 @@ def main() -> None:
         "init": a.init, "best_step": res.best_step, "best_val": res.best_val, "history": res.history,
         "ctrv_val": ctrv_ade(val), "truck_val": truck_val, "ctrv_truck_val": ctrv_ade(truck),
         "wall_s": round(time.perf_counter() - t0, 1), "n_params": expert.n_params(),
-        "v0_weights": a.v0_weights,
+        "v0_weights": a.v0_weights, "ema_warmup": a.ema_warmup, "refit_scale": a.refit_scale,
     }
     out["temperature"] = {str(g): temperature_ade(expert, val, inputs.cache, tcfg.val_seed, g) for g in TEMPS}
     out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)
