@@ -57,17 +57,7 @@ def set_ema_warmup(offset: float) -> None:
     """Override the EMA's warm-up decay (1 + n) / (10 + n) with (1 + n) / (offset + n) for this
     process: its averaging window is about n / (offset - 1) updates, a fixed fraction of the run."""
     import truckvla.training as training
-
-    def update(self, n_updates: int) -> None:
-        d = min(self.decay, (1 + n_updates) / (offset + n_updates))
-        with torch.no_grad():
-            for k, v in self.expert.state_dict().items():
-                if v.is_floating_point():
-                    self.state[k].lerp_(v, 1.0 - d)
-                else:
-                    self.state[k].copy_(v)
-
-    training._EMA.update = update
+    training._EMA.WARM_UP = offset
 
 
 @torch.no_grad()
@@ -81,7 +71,8 @@ def refit_flow_scale(expert, train, cache, how: str) -> None:
         factor = (residual / before).square().mean((0, 1)).sqrt()
         expert.flow_scale.copy_(before * factor)
     ratio = expert.flow_scale / before
-    print(f"flow scale refit ({how}): mean ratio accel {ratio[:, 0].mean():.3f}, curvature {ratio[:, 1].mean():.3f}")
+    print(f"flow scale refit ({how}): mean ratio accel {ratio[:, 0].mean():.3f}, "
+          f"curvature {ratio[:, 1].mean():.3f}")
 
 
 class HistoryRecomputed:

@@ -486,8 +486,10 @@ def _load_last(
 
 
 class _EMA:
-    """Exponential moving average of the weights, decay min(decay, (1 + n) / (10 + n)) after n updates
-    (so early averages are not anchored at the initialization)."""
+    """Exponential moving average of the weights, decay min(decay, (1 + n) / (WARM_UP + n)) after n
+    updates (so early averages are not anchored at the initialization)."""
+
+    WARM_UP = 10  # the average spans about the last n / (WARM_UP - 1) updates until decay caps it
 
     def __init__(self, expert: ActionExpert, decay: float, state: dict[str, Tensor] | None = None):
         self.expert, self.decay = expert, decay
@@ -495,7 +497,7 @@ class _EMA:
         self.state = state if state else {k: v.detach().clone() for k, v in own.items()}
 
     def update(self, n_updates: int) -> None:
-        d = min(self.decay, (1 + n_updates) / (10 + n_updates))
+        d = min(self.decay, (1 + n_updates) / (self.WARM_UP + n_updates))
         with torch.no_grad():
             for k, v in self.expert.state_dict().items():
                 if v.is_floating_point():
