@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.host import one_thread_matmul_gflops
+from bench.host import host_line
 from stages.catalog import CATALOG
 from stages.synth import corpus_specs, synth_one
 from truckvla.backbones import build_backbone
@@ -95,7 +95,7 @@ def main() -> None:
                 for phase, value in drive.timings.items():
                     seconds[name][phase] += value
     n = len(chosen)
-    print(f"host: 1-thread fp32 matmul {one_thread_matmul_gflops():.1f} GFLOP/s; one torch thread; "
+    print(f"{host_line()}; one torch thread; "
           f"{n} scenarios ({', '.join(s.scenario_id for s in chosen)}), replanning at "
           f"{p.closed_loop.replan_hz:g} Hz, {ticks['ctrv'] // n} ticks per drive")
     print(f"{'policy':8s} {'ticks/s':>8s} {'s/drive':>8s}  " + "  ".join(f"{k:>8s}" for k in PHASES))

@@ -1,9 +1,14 @@
 """The host's speed, which every bench prints beside its times so that figures from different (or
-shared) machines compare: the fp32 matmul rate."""
+shared) machines compare: the fp32 matmul rate, and the CPU it ran on. The CPU matters for numbers
+too, not only for times: torch picks its kernels by instruction set (AVX2, AVX-512), which orders
+float reductions differently, so the same seeds train to slightly different weights on another one.
+
+    python bench/host.py"""
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import torch
 
@@ -30,3 +35,21 @@ def one_thread_matmul_gflops() -> float:
         return matmul_gflops(1024)
     finally:
         torch.set_num_threads(threads)
+
+
+def cpu() -> str:
+    """The CPU model (/proc/cpuinfo) and the instruction set torch's CPU kernels use."""
+    info = Path("/proc/cpuinfo")
+    names = [line.split(":", 1)[1].strip() for line in info.read_text().splitlines()
+             if line.startswith("model name")] if info.exists() else []
+    model = names[0] if names else "unknown CPU"
+    return f"{model} x{len(names) or '?'}, torch kernels {torch.backends.cpu.get_cpu_capability()}"
+
+
+def host_line() -> str:
+    gflops = one_thread_matmul_gflops()
+    return f"host: {cpu()}; 1-thread fp32 matmul {gflops:.1f} GFLOP/s (a shared machine reads low)"
+
+
+if __name__ == "__main__":
+    print(host_line())

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from host import one_thread_matmul_gflops  # bench/host.py: the script's own directory is on sys.path
+from host import host_line  # bench/host.py: the script's own directory is on sys.path
 
 from truckvla.config import load_params
 from truckvla.logs.files import log_files
@@ -53,7 +53,7 @@ def main() -> None:
     n_plans = int(sys.argv[2]) if len(sys.argv) > 2 else 10
     p = load_params()
     cfg = p.score
-    print(f"host: 1-thread fp32 matmul {one_thread_matmul_gflops():.1f} GFLOP/s (a shared machine reads low)")
+    print(host_line())
     t_load = t_track = t_score = 0.0
     windows = rollouts = 0
     for path in test_logs(n_logs):

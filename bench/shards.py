@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import yaml
-from host import one_thread_matmul_gflops  # bench/host.py: the script's own directory is on sys.path
+from host import host_line  # bench/host.py: the script's own directory is on sys.path
 
 from pipeline.dvc import repro
 from truckvla.config import load_params
@@ -68,7 +68,7 @@ def main() -> None:
     scenarios = {k: int(v) for k, v in (kv.split("=") for kv in args.scenarios.split(","))}
     from distributed import Client, LocalCluster
 
-    print(f"host: 1-thread fp32 matmul {one_thread_matmul_gflops():.1f} GFLOP/s (a shared machine reads low)")
+    print(host_line())
     with tempfile.TemporaryDirectory() as tmp, \
             LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
                          dashboard_address=None) as cluster, Client(cluster) as client:
