@@ -4,7 +4,7 @@ sideways, standing in for a model's plan), with the time split into tracking and
 
 The default study scores 130 test windows x (1 logged + 1 CTRV + 10 models x 5 seeds) = ~5,400 rollouts
 inside the issue's 5-minute budget on 2 shared cores, so one rollout must take well under 50 ms.
-The host's 1-thread fp32 matmul GFLOP/s is printed beside the times (the machine may be shared).
+The host (its CPU, torch's kernel set, 1-thread fp32 matmul GFLOP/s: bench/host.py) is printed too.
 
 Run: .venv/bin/python bench/score.py [n_logs] [plans_per_window]
 """
