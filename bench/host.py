@@ -8,9 +8,10 @@ float reductions differently, so the same seeds train to slightly different weig
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import torch
+
+from truckvla.device import cpu_name
 
 
 def matmul_gflops(size: int = 1024, seconds: float = 0.4, device: torch.device | str = "cpu") -> float:
@@ -37,18 +38,9 @@ def one_thread_matmul_gflops() -> float:
         torch.set_num_threads(threads)
 
 
-def cpu() -> str:
-    """The CPU model (/proc/cpuinfo) and the instruction set torch's CPU kernels use."""
-    info = Path("/proc/cpuinfo")
-    names = [line.split(":", 1)[1].strip() for line in info.read_text().splitlines()
-             if line.startswith("model name")] if info.exists() else []
-    model = names[0] if names else "unknown CPU"
-    return f"{model} x{len(names) or '?'}, torch kernels {torch.backends.cpu.get_cpu_capability()}"
-
-
 def host_line() -> str:
     gflops = one_thread_matmul_gflops()
-    return f"host: {cpu()}; 1-thread fp32 matmul {gflops:.1f} GFLOP/s (a shared machine reads low)"
+    return f"host: {cpu_name()}; 1-thread fp32 matmul {gflops:.1f} GFLOP/s (a shared machine reads low)"
 
 
 if __name__ == "__main__":

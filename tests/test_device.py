@@ -24,7 +24,9 @@ def test_cpu_is_the_cpu_and_auto_is_the_cpu_without_a_gpu(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert dev.torch_device("cpu") == torch.device("cpu")
     assert dev.torch_device("auto") == torch.device("cpu")
-    assert dev.describe(dev.torch_device("auto")) == "cpu"
+    described = dev.describe(dev.torch_device("auto"))
+    assert described.startswith("cpu (") and described.endswith(
+        f"torch kernels {torch.backends.cpu.get_cpu_capability()})")
 
 
 def test_auto_picks_cuda_when_torch_sees_a_gpu(monkeypatch):

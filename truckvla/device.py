@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from contextlib import nullcontext
+from functools import cache
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -47,8 +49,23 @@ def torch_device(spec: str) -> torch.device:
     return torch.device("cuda", index)
 
 
+@cache
+def cpu_name() -> str:
+    """The CPU model (/proc/cpuinfo), its core count and the instruction set torch's CPU kernels use:
+    the kernels order float reductions by instruction set, so the same seeds give slightly different
+    numbers on an AVX2 and an AVX-512 CPU (docs/experiments.md section 11)."""
+    info = Path("/proc/cpuinfo")
+    names = [line.split(":", 1)[1].strip() for line in info.read_text().splitlines()
+             if line.startswith("model name")] if info.exists() else []
+    model = names[0] if names else "unknown CPU"
+    return f"{model} x{len(names) or '?'}, torch kernels {torch.backends.cpu.get_cpu_capability()}"
+
+
 def describe(device: torch.device) -> str:
-    """What a run records about its device: 'cpu' or 'cuda:0 (NVIDIA H100 80GB HBM3)'."""
+    """What a run records about its device: 'cpu (AMD EPYC 7B13 x2, torch kernels AVX2)' or
+    'cuda:0 (NVIDIA H100 80GB HBM3)'."""
+    if device.type == "cpu":
+        return f"cpu ({cpu_name()})"
     if device.type != "cuda":
         return str(device)
     index = device.index if device.index is not None else torch.cuda.current_device()
