@@ -205,6 +205,19 @@ def test_resuming_an_interrupted_run_gives_the_same_final_weights(task, tmp_path
     assert r_other.resumed_from is None
 
 
+def test_a_checkpoint_written_by_other_code_is_not_resumed(task, tmp_path, monkeypatch):
+    import truckvla.training as training
+
+    train, val, contexts = task
+    cfg = dataclasses.replace(TRAIN, steps=24, val_every=8, checkpoint_every=5)
+    train_expert(new_expert(), train, val, contexts, cfg, tmp_path / "b", work_dir=tmp_path / "work",
+                 progress=False, stop_after=13)
+    monkeypatch.setattr(training, "code_fingerprint", lambda: "another version of the package")
+    result = train_expert(new_expert(), train, val, contexts, cfg, tmp_path / "b", work_dir=tmp_path / "work",
+                          progress=False)
+    assert result.resumed_from is None and len(result.losses) == 24
+
+
 def test_a_non_finite_loss_stops_with_step_and_batch_ids_and_keeps_the_last_good_checkpoint(task, tmp_path):
     train, val, contexts = task
     bad = dataclasses.replace(train, actions=train.actions.clone())

@@ -14,7 +14,7 @@
   the earlier), so selection never sees test data. With ``cfg.ema_decay > 0`` the validated and kept
   weights are an exponential moving average of the trained ones;
 * checkpoints: ``work_dir/last.safetensors`` (weights, optimizer state, best weights so far) +
-  ``last.json`` (step, losses, validation history, a fingerprint of config + data + init) every
+  ``last.json`` (step, losses, validation history, a fingerprint of config + data + init + code) every
   ``checkpoint_every`` steps; the selected model goes to ``out_dir/model.safetensors`` +
   ``config.json`` (truckvla.expert.save_expert). A run whose ``work_dir`` holds a checkpoint with
   the same fingerprint resumes from it; the final weights equal an uninterrupted run's bit for bit;
@@ -37,6 +37,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Protocol
 
@@ -416,6 +417,18 @@ def _optimizer(expert: ActionExpert, cfg: TrainConfig) -> torch.optim.AdamW:
         return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
 
 
+@cache
+def code_fingerprint() -> str:
+    """md5 of the truckvla package's Python sources: a checkpoint written by other code is not resumed
+    (its weights were trained by another loss, model or data pipeline)."""
+    h = hashlib.md5()
+    package = Path(__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        h.update(str(path.relative_to(package)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
 def _fingerprint(
     expert: ActionExpert, cfg: TrainConfig, train: WindowSet, val: WindowSet, init: str, extra: dict | None
 ) -> str:
@@ -425,6 +438,7 @@ def _fingerprint(
         "train": asdict(cfg),
         "init": init,
         "extra": extra or {},
+        "code": code_fingerprint(),
         "train_windows": list(train.window_ids),
         "val_windows": list(val.window_ids),
     }
@@ -468,7 +482,7 @@ def _load_last(
         return None
     meta = json.loads(meta_path.read_text())
     if meta.get("fingerprint") != fingerprint:
-        print(f"note: {weights} belongs to another run (config, data or init differ); starting fresh")
+        print(f"note: {weights} belongs to another run (config, data, init or code differ); starting fresh")
         return None
     tensors = load_file(str(weights))
     model = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
