@@ -60,6 +60,27 @@ def set_ema_warmup(offset: float) -> None:
     training._EMA.WARM_UP = offset
 
 
+def set_draws(draws: int) -> None:
+    """Section 13's experiment: every training window's loss averages `draws` (noise, flow time) pairs
+    sharing its encoded context (its candidates, as in best-of sampling), for this process.
+    Validation's fixed-noise loss (called with eps and tau) is unchanged."""
+    import truckvla.training as training
+    from truckvla.device import randn
+    from truckvla.flow import cfm_loss, interpolate, sample_tau
+
+    def loss(expert, x_star, context, *, eps=None, tau=None, generator=None, schedule="beta"):
+        if eps is not None or tau is not None:
+            return cfm_loss(expert, x_star, context, eps=eps, tau=tau, generator=generator, schedule=schedule)
+        memory = expert.encode_context(context)
+        x = x_star.repeat_interleave(draws, 0)
+        noise = randn(x.shape, generator, x.device, x.dtype)
+        times = sample_tau(x.shape[0], generator, schedule, device=x.device).to(x.dtype)
+        x_tau, target = interpolate(x, expert.source(noise, memory), times)
+        return ((expert(x_tau, times, memory).velocity - target) / expert.flow_scale).square().mean()
+
+    training.cfm_loss = loss
+
+
 @torch.no_grad()
 def refit_flow_scale(expert, train, cache, how: str) -> None:
     """Section 10's experiment: the flow scale refit on the fine-tuning windows."""
@@ -140,9 +161,13 @@ def main() -> None:
                          "(full) or one factor per action channel on the inherited shape (ratio)")
     ap.add_argument("--ema-warmup", type=float, default=None,
                     help="the EMA warm-up's offset (truckvla.training._EMA: 10)")
+    ap.add_argument("--draws", type=int, default=1,
+                    help="(noise, flow time) draws per training window sharing its context (set_draws)")
     a = ap.parse_args()
     if a.ema_warmup:
         set_ema_warmup(a.ema_warmup)
+    if a.draws > 1:
+        set_draws(a.draws)
     p = params()
     if a.v0_weights:
         set_v0_weights(*a.v0_weights)
@@ -180,6 +205,7 @@ def main() -> None:
         "ctrv_val": ctrv_ade(val), "truck_val": truck_val, "ctrv_truck_val": ctrv_ade(truck),
         "wall_s": round(time.perf_counter() - t0, 1), "n_params": expert.n_params(),
         "v0_weights": a.v0_weights, "ema_warmup": a.ema_warmup, "refit_scale": a.refit_scale,
+        "draws": a.draws,
     }
     out["temperature"] = {str(g): temperature_ade(expert, val, inputs.cache, tcfg.val_seed, g) for g in TEMPS}
     out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)
