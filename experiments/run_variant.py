@@ -81,6 +81,19 @@ def set_draws(draws: int) -> None:
     training.cfm_loss = loss
 
 
+def set_tau_beta(a: float) -> None:
+    """Section 14's experiment: the "beta" flow-time schedule's u ~ Beta(1.5, 1) becomes Beta(a, 1)
+    (inverse CDF U^(1/a)) for this process; a larger a puts more weight on the noisy end."""
+    import truckvla.flow as flow
+
+    def sample_tau(n, generator=None, schedule="beta", device="cpu"):
+        uni = torch.rand(n, generator=generator).to(device)
+        u = uni.pow(1.0 / a) if schedule == "beta" else uni
+        return flow.TAU_MAX * (1.0 - u)
+
+    flow.sample_tau = sample_tau
+
+
 @torch.no_grad()
 def refit_flow_scale(expert, train, cache, how: str) -> None:
     """Section 10's experiment: the flow scale refit on the fine-tuning windows."""
@@ -163,7 +176,11 @@ def main() -> None:
                     help="the EMA warm-up's offset (truckvla.training._EMA: 10)")
     ap.add_argument("--draws", type=int, default=1,
                     help="(noise, flow time) draws per training window sharing its context (set_draws)")
+    ap.add_argument("--tau-beta", type=float, default=None,
+                    help="the beta flow-time schedule's first parameter (truckvla.flow: 1.5; set_tau_beta)")
     a = ap.parse_args()
+    if a.tau_beta:
+        set_tau_beta(a.tau_beta)
     if a.ema_warmup:
         set_ema_warmup(a.ema_warmup)
     if a.draws > 1:
@@ -205,7 +222,7 @@ def main() -> None:
         "ctrv_val": ctrv_ade(val), "truck_val": truck_val, "ctrv_truck_val": ctrv_ade(truck),
         "wall_s": round(time.perf_counter() - t0, 1), "n_params": expert.n_params(),
         "v0_weights": a.v0_weights, "ema_warmup": a.ema_warmup, "refit_scale": a.refit_scale,
-        "draws": a.draws,
+        "draws": a.draws, "tau_beta": a.tau_beta,
     }
     out["temperature"] = {str(g): temperature_ade(expert, val, inputs.cache, tcfg.val_seed, g) for g in TEMPS}
     out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)
