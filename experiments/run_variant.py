@@ -85,11 +85,12 @@ def set_tau_beta(a: float) -> None:
     """Section 14's experiment: the "beta" flow-time schedule's u ~ Beta(1.5, 1) becomes Beta(a, 1)
     (inverse CDF U^(1/a)) for this process; a larger a puts more weight on the noisy end."""
     import truckvla.flow as flow
+    stage_schedule = flow.sample_tau
 
     def sample_tau(n, generator=None, schedule="beta", device="cpu"):
-        uni = torch.rand(n, generator=generator).to(device)
-        u = uni.pow(1.0 / a) if schedule == "beta" else uni
-        return flow.TAU_MAX * (1.0 - u)
+        if schedule != "beta":  # uniform, and the stage's error for an unknown name
+            return stage_schedule(n, generator, schedule, device)
+        return flow.TAU_MAX * (1.0 - torch.rand(n, generator=generator).to(device).pow(1.0 / a))
 
     flow.sample_tau = sample_tau
 
