@@ -66,33 +66,19 @@ def set_draws(draws: int) -> None:
     Validation's fixed-noise loss (called with eps and tau) is unchanged."""
     import truckvla.training as training
     from truckvla.device import randn
-    from truckvla.flow import cfm_loss, interpolate, sample_tau
+    from truckvla.flow import TAU_BETA, cfm_loss, interpolate, sample_tau
 
-    def loss(expert, x_star, context, *, eps=None, tau=None, generator=None, schedule="beta"):
+    def loss(expert, x_star, context, *, eps=None, tau=None, generator=None, tau_beta=TAU_BETA):
         if eps is not None or tau is not None:
-            return cfm_loss(expert, x_star, context, eps=eps, tau=tau, generator=generator, schedule=schedule)
+            return cfm_loss(expert, x_star, context, eps=eps, tau=tau, generator=generator, tau_beta=tau_beta)
         memory = expert.encode_context(context)
         x = x_star.repeat_interleave(draws, 0)
         noise = randn(x.shape, generator, x.device, x.dtype)
-        times = sample_tau(x.shape[0], generator, schedule, device=x.device).to(x.dtype)
+        times = sample_tau(x.shape[0], generator, tau_beta, device=x.device).to(x.dtype)
         x_tau, target = interpolate(x, expert.source(noise, memory), times)
         return ((expert(x_tau, times, memory).velocity - target) / expert.flow_scale).square().mean()
 
     training.cfm_loss = loss
-
-
-def set_tau_beta(a: float) -> None:
-    """Section 14's experiment: the "beta" flow-time schedule's u ~ Beta(1.5, 1) becomes Beta(a, 1)
-    (inverse CDF U^(1/a)) for this process; a larger a puts more weight on the noisy end."""
-    import truckvla.flow as flow
-    stage_schedule = flow.sample_tau
-
-    def sample_tau(n, generator=None, schedule="beta", device="cpu"):
-        if schedule != "beta":  # uniform, and the stage's error for an unknown name
-            return stage_schedule(n, generator, schedule, device)
-        return flow.TAU_MAX * (1.0 - torch.rand(n, generator=generator).to(device).pow(1.0 / a))
-
-    flow.sample_tau = sample_tau
 
 
 @torch.no_grad()
@@ -178,10 +164,8 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=1,
                     help="(noise, flow time) draws per training window sharing its context (set_draws)")
     ap.add_argument("--tau-beta", type=float, default=None,
-                    help="the beta flow-time schedule's first parameter (truckvla.flow: 1.5; set_tau_beta)")
+                    help="train.tau_beta for this run (section 14; the same as --train tau_beta=A)")
     a = ap.parse_args()
-    if a.tau_beta:
-        set_tau_beta(a.tau_beta)
     if a.ema_warmup:
         set_ema_warmup(a.ema_warmup)
     if a.draws > 1:
@@ -196,6 +180,8 @@ def main() -> None:
     tcfg = p.base.train if a.base_train or a.init is None else p.sft.train
     tcfg = replace(tcfg, **{"steps": a.steps, "val_every": max(a.steps // 10, 1),
                             "checkpoint_every": a.steps, **_kv(a.train)})
+    if a.tau_beta:
+        tcfg = replace(tcfg, tau_beta=a.tau_beta)
     scenarios = inputs.manifest["budgets"][a.corpus][str(a.subset[0])][a.subset[1]] if a.subset else None
     train = split_windows(inputs, a.corpus, "train", scenario_ids=scenarios)
     val = split_windows(inputs, a.corpus, "val").spread(tcfg.val_max_windows)
@@ -223,7 +209,7 @@ def main() -> None:
         "ctrv_val": ctrv_ade(val), "truck_val": truck_val, "ctrv_truck_val": ctrv_ade(truck),
         "wall_s": round(time.perf_counter() - t0, 1), "n_params": expert.n_params(),
         "v0_weights": a.v0_weights, "ema_warmup": a.ema_warmup, "refit_scale": a.refit_scale,
-        "draws": a.draws, "tau_beta": a.tau_beta,
+        "draws": a.draws, "tau_beta": tcfg.tau_beta,
     }
     out["temperature"] = {str(g): temperature_ade(expert, val, inputs.cache, tcfg.val_seed, g) for g in TEMPS}
     out["temperature_truck"] = {str(g): temperature_ade(expert, truck, inputs.cache, tcfg.val_seed, g)

@@ -60,9 +60,9 @@ def test_noise_is_drawn_on_the_cpu_and_moved_so_every_device_sees_the_same_numbe
     assert torch.equal(cpu, torch.randn(3, 64, 2, generator=torch.Generator().manual_seed(5)))
     moved = dev.randn((3, 64, 2), torch.Generator().manual_seed(5), "meta")
     assert moved.device.type == "meta" and moved.shape == cpu.shape and moved.dtype == cpu.dtype
-    taus = sample_tau(8, torch.Generator().manual_seed(1), "beta")
-    assert torch.equal(taus, sample_tau(8, torch.Generator().manual_seed(1), "beta", device="cpu"))
-    assert sample_tau(8, torch.Generator().manual_seed(1), "beta", device="meta").device.type == "meta"
+    taus = sample_tau(8, torch.Generator().manual_seed(1))
+    assert torch.equal(taus, sample_tau(8, torch.Generator().manual_seed(1), device="cpu"))
+    assert sample_tau(8, torch.Generator().manual_seed(1), device="meta").device.type == "meta"
 
 
 def test_autocast_is_only_ever_on_for_cuda():

@@ -10,7 +10,16 @@ from torch import nn
 
 from truckvla.config import ExpertConfig
 from truckvla.expert import ActionExpert, ContextMemory, ExpertOutput
-from truckvla.flow import TAU_MAX, best_of, cfm_loss, euler_sample, interpolate, sample_tau, tau_grid
+from truckvla.flow import (
+    TAU_BETA,
+    TAU_MAX,
+    best_of,
+    cfm_loss,
+    euler_sample,
+    interpolate,
+    sample_tau,
+    tau_grid,
+)
 
 CFG = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
 
@@ -58,22 +67,34 @@ def test_interpolant_endpoints_and_target_velocity():
     torch.testing.assert_close(mid, 0.25 * x_star + 0.75 * eps)
 
 
-def test_tau_follows_0999_times_one_minus_beta_15_1_by_default_and_uniform_as_an_option():
+def test_tau_follows_0999_times_one_minus_beta_a_1_with_pi0s_a_15_by_default():
     g = torch.Generator().manual_seed(0)
     tau = sample_tau(200_000, g)
     assert tau.min() >= 0 and tau.max() <= TAU_MAX
-    # P(tau <= t) = 1 - (1 - t / 0.999)^1.5 ; u ~ Beta(1.5, 1) has mean 0.6 -> tau mean 0.999 * 0.4
-    for t in (0.1, 0.3, 0.5, 0.8):
-        expected = 1 - (1 - t / TAU_MAX) ** 1.5
-        assert abs(float((tau <= t).float().mean()) - expected) < 0.005
-    assert abs(float(tau.mean()) - TAU_MAX * 0.4) < 0.003
-    uni = sample_tau(200_000, g, "uniform")
+    # P(tau <= t) = 1 - (1 - t / 0.999)^a ; u ~ Beta(a, 1) has mean a / (a + 1) -> tau mean 0.999 / (a + 1)
+    for a in (TAU_BETA, 3.0):
+        tau = sample_tau(200_000, g, beta=a)
+        for t in (0.1, 0.3, 0.5, 0.8):
+            expected = 1 - (1 - t / TAU_MAX) ** a
+            assert abs(float((tau <= t).float().mean()) - expected) < 0.005
+        assert abs(float(tau.mean()) - TAU_MAX / (a + 1)) < 0.003
+    uni = sample_tau(200_000, g, beta=1.0)
     assert (
         abs(float(uni.mean()) - TAU_MAX / 2) < 0.003
         and abs(float((uni <= 0.3).float().mean()) - 0.3 / TAU_MAX) < 0.005
     )
-    with pytest.raises(ValueError, match="beta' or 'uniform"):
-        sample_tau(3, g, "logit")
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="tau beta must be > 0"):
+            sample_tau(3, g, beta=bad)
+
+
+def test_tau_draws_are_those_of_the_fixed_beta_15_and_uniform_schedules_bit_for_bit():
+    """tau_beta replaced a two-name schedule (u = U^(2/3) or U): its 1.5 and 1 must draw the same bits,
+    or every stage's numbers would move."""
+    uni = torch.rand(1000, generator=torch.Generator().manual_seed(4))
+    draws = {a: sample_tau(1000, torch.Generator().manual_seed(4), beta=a) for a in (TAU_BETA, 1.0)}
+    assert torch.equal(draws[TAU_BETA], TAU_MAX * (1.0 - uni.pow(2.0 / 3.0)))
+    assert torch.equal(draws[1.0], TAU_MAX * (1.0 - uni))
 
 
 def test_cfm_loss_is_the_mse_to_x_star_minus_eps():

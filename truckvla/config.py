@@ -218,7 +218,7 @@ class TrainConfig:
     warmup_steps: int  # linear warm-up from 0, then cosine decay to min_lr_ratio * lr at `steps`
     min_lr_ratio: float  # floor of the cosine schedule, as a share of lr
     grad_clip: float  # max global gradient norm; 0 disables clipping
-    tau_schedule: Literal["beta", "uniform"]  # training flow time: 0.999 (1 - u), u ~ Beta(1.5, 1) or U(0, 1)
+    tau_beta: float  # training flow time 0.999 (1 - u), u ~ Beta(tau_beta, 1): > 1 favours noise; 1 = uniform
     val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
     val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
     val_samples: int  # seeded noise draws per validation window (ADE averaged over them)
@@ -233,7 +233,7 @@ class TrainConfig:
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay: must be in [0, 1), got {self.ema_decay}")
         _check_val_early(self.val_early, self.steps)
-        for name in ("steps", "batch_size", "lr", "val_every", "val_samples", "checkpoint_every"):
+        for name in ("steps", "batch_size", "lr", "tau_beta", "val_every", "val_samples", "checkpoint_every"):
             _positive(name, getattr(self, name))
         for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
             _non_negative(name, getattr(self, name))

@@ -6,9 +6,10 @@ Conventions (DESIGN.md section 6, the paper's Eq. for L_SFT)
   ``eps ~ N(0, I)`` (truckvla.expert "FLOW SPACE"; prior 0 and s 1 give the plain flow); target
   velocity ``x* - x_0``; the loss is the mean squared error over the ``[N, 64, 2]`` actions, divided
   by ``s`` (the standardized space);
-* training flow time ``tau = 0.999 (1 - u)`` with ``u ~ Beta(1.5, 1)`` (``"beta"``, the default: more
-  weight on the noisy end) or ``u ~ U(0, 1)`` (``"uniform"``). Beta(1.5, 1) has CDF ``u^1.5``, so it
-  is drawn exactly by inversion from a seeded uniform (``torch.Generator`` friendly);
+* training flow time ``tau = 0.999 (1 - u)`` with ``u ~ Beta(a, 1)``: ``a = 1.5`` (pi0's schedule, the
+  default) puts more weight on the noisy end, a larger ``a`` more still, ``a = 1`` is uniform.
+  Beta(a, 1) has CDF ``u^a``, so it is drawn exactly by inversion from a seeded uniform
+  (``torch.Generator`` friendly);
 * sampling: ``x_0 = expert.source(noise)`` from the given noise, ``K`` Euler steps on the even grid
   ``tau_k = k / K``:
   ``x_{k+1} = x_k + dtau_k (v_k + dv_k)``, ``v_k = v_phi(x_k, tau_k, z)``, where ``dv_k`` is the
@@ -21,7 +22,7 @@ Everything here is differentiable; wrap calls in ``torch.no_grad()`` for plain i
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -30,10 +31,11 @@ from truckvla.device import randn
 from truckvla.expert import ActionExpert, ContextMemory
 
 TAU_MAX = 0.999
-TauSchedule = Literal["beta", "uniform"]
+TAU_BETA = 1.5  # u ~ Beta(1.5, 1): pi0's training flow-time schedule
 Correction = Callable[[Tensor, Tensor, Tensor, Tensor, int], Tensor]
 
 __all__ = [
+    "TAU_BETA",
     "TAU_MAX",
     "SampleResult",
     "best_of",
@@ -48,18 +50,14 @@ __all__ = [
 def sample_tau(
     n: int,
     generator: torch.Generator | None = None,
-    schedule: TauSchedule = "beta",
+    beta: float = TAU_BETA,
     device: torch.device | str = "cpu",
 ) -> Tensor:
-    """n training flow times: 0.999 (1 - u), u ~ Beta(1.5, 1) (inverse CDF u = U^(2/3)) or U(0, 1)."""
+    """n training flow times: 0.999 (1 - u), u ~ Beta(beta, 1) by the inverse CDF u = U^(1 / beta)."""
+    if not beta > 0:
+        raise ValueError(f"tau beta must be > 0 (1 = uniform flow times), got {beta!r}")
     uni = torch.rand(n, generator=generator).to(device)  # drawn on the CPU: the same taus on every device
-    if schedule == "beta":
-        u = uni.pow(2.0 / 3.0)
-    elif schedule == "uniform":
-        u = uni
-    else:
-        raise ValueError(f"tau schedule must be 'beta' or 'uniform', got {schedule!r}")
-    return TAU_MAX * (1.0 - u)
+    return TAU_MAX * (1.0 - uni.pow(1.0 / beta))
 
 
 def interpolate(x_star: Tensor, eps: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
@@ -76,14 +74,14 @@ def cfm_loss(
     eps: Tensor | None = None,
     tau: Tensor | None = None,
     generator: torch.Generator | None = None,
-    schedule: TauSchedule = "beta",
+    tau_beta: float = TAU_BETA,
 ) -> Tensor:
     """The conditional flow-matching MSE. Noise and flow time are drawn from `generator` unless given."""
     n = x_star.shape[0]
     if eps is None:
         eps = randn(x_star.shape, generator, x_star.device, x_star.dtype)
     if tau is None:
-        tau = sample_tau(n, generator, schedule, device=x_star.device).to(x_star.dtype)
+        tau = sample_tau(n, generator, tau_beta, device=x_star.device).to(x_star.dtype)
     memory = context if isinstance(context, ContextMemory) else expert.encode_context(context)
     x_tau, target = interpolate(x_star, expert.source(eps, memory), tau)
     velocity = expert(x_tau, tau, memory).velocity

@@ -380,7 +380,7 @@ def validate(
     noise = _val_noise(len(windows), samples, expert.horizon, seed).to(device)
     fm_gen = torch.Generator().manual_seed(_seed(seed, 2))
     eps = randn((len(windows), expert.horizon, 2), fm_gen, device)
-    tau = sample_tau(len(windows), fm_gen, "uniform", device)
+    tau = sample_tau(len(windows), fm_gen, beta=1.0, device=device)  # uniform
     ades, fdes, fm = [], [], 0.0
     per_batch = max(VAL_BATCH // samples, 1)
     for start in range(0, len(windows), per_batch):
@@ -668,7 +668,7 @@ def _train(
             lr = apply_lr(opt, cfg, step)
             with autocast(device, amp):
                 loss = cfm_loss(expert, train.actions[rows], context, generator=gen,
-                                schedule=cfg.tau_schedule)
+                                tau_beta=cfg.tau_beta)
             bad, grad_norm = optimizer_step(opt, list(expert.parameters()), loss, cfg.grad_clip)
             if bad is not None:
                 ids = [train.window_ids[i] for i in rows.tolist()]
