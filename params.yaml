@@ -115,7 +115,7 @@ base:                    # the car-pretrained expert ("off-the-shelf" model)
     warmup_steps: 50
     min_lr_ratio: 0.05
     grad_clip: 1.0
-    tau_beta: 1.5        # flow times 0.999 (1 - u), u ~ Beta(tau_beta, 1): pi0's; 1 = uniform
+    tau_beta: 1.5        # pi0's; 3 is better on car val, no better a start for trucks (docs/experiments.md s. 14)
     val_every: 500
     val_max_windows: 0   # every car val window: selection on 100 was noise (docs/experiments.md)
     val_samples: 1
@@ -134,7 +134,7 @@ sft:                     # Targeted / General / General->Targeted truck SFT, all
     warmup_steps: 20
     min_lr_ratio: 0.05
     grad_clip: 1.0
-    tau_beta: 1.5
+    tau_beta: 1.5        # 3 gained nothing from the study's Base (docs/experiments.md s. 15)
     val_every: 50
     val_early:           # also validate after these updates: the 2- and 10-scenario sweep members
       - 1                # can peak within the first 10, and with validations only at 5, 10, ... the

@@ -218,7 +218,7 @@ class TrainConfig:
     warmup_steps: int  # linear warm-up from 0, then cosine decay to min_lr_ratio * lr at `steps`
     min_lr_ratio: float  # floor of the cosine schedule, as a share of lr
     grad_clip: float  # max global gradient norm; 0 disables clipping
-    tau_beta: float  # training flow time 0.999 (1 - u), u ~ Beta(tau_beta, 1): > 1 favours noise; 1 = uniform
+    tau_beta: float  # flow times 0.999 (1 - u), u ~ Beta(tau_beta, 1): 1 = uniform, > 1 more near the noise
     val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
     val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
     val_samples: int  # seeded noise draws per validation window (ADE averaged over them)
