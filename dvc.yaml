@@ -21,6 +21,7 @@ stages:
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
       - truckvla/sharding.py
+      - truckvla/timebase.py
       - truckvla/world
     params:
       - profile
@@ -44,6 +45,7 @@ stages:
       - truckvla/config.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/timebase.py
       - truckvla/world
       - data/raw/synth/shards
     params:
@@ -63,6 +65,7 @@ stages:
       - truckvla/__init__.py
       - truckvla/config.py
       - truckvla/logs
+      - truckvla/timebase.py
       - ${ingest.sources.car}
       - ${ingest.sources.targeted}
       - ${ingest.sources.general}
@@ -85,6 +88,7 @@ stages:
       - truckvla/__init__.py
       - truckvla/config.py
       - truckvla/splits.py
+      - truckvla/timebase.py
       - data/windows/windows.parquet
     params:
       - profile
@@ -111,6 +115,7 @@ stages:
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
       - truckvla/sharding.py
+      - truckvla/timebase.py
       - data/windows
     params:
       - profile
@@ -139,13 +144,17 @@ stages:
       - truckvla/backbones
       - truckvla/cache.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/seeds.py
+      - truckvla/timebase.py
       - truckvla/training.py
       - data/windows            # windows.parquet; the images too when the backbone runs online
       - data/splits
@@ -177,13 +186,17 @@ stages:
       - truckvla/backbones
       - truckvla/cache.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/seeds.py
+      - truckvla/timebase.py
       - truckvla/training.py
       - data/windows
       - data/splits
@@ -219,15 +232,19 @@ stages:
       - truckvla/backbones
       - truckvla/cache.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/seeds.py
       - truckvla/steer_training.py
       - truckvla/steering.py
+      - truckvla/timebase.py
       - truckvla/training.py
       - data/windows
       - data/splits
@@ -272,6 +289,7 @@ stages:
       - truckvla/baselines.py
       - truckvla/cache.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/evaluation.py
@@ -279,8 +297,11 @@ stages:
       - truckvla/flow.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/seeds.py
       - truckvla/steering.py
+      - truckvla/timebase.py
       - truckvla/training.py
       - data/windows
       - data/splits
@@ -319,6 +340,7 @@ stages:
       - truckvla/baselines.py
       - truckvla/cache.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/evaluation.py
@@ -326,8 +348,11 @@ stages:
       - truckvla/flow.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/seeds.py
       - truckvla/steering.py
+      - truckvla/timebase.py
       - truckvla/training.py
       - data/windows
       - data/splits
@@ -372,6 +397,7 @@ stages:
       - truckvla/logs
       - truckvla/metrics.py
       - truckvla/scoring
+      - truckvla/timebase.py
       - truckvla/world
       - data/windows/windows.parquet
       - data/eval
@@ -409,15 +435,19 @@ stages:
       - truckvla/cache.py
       - truckvla/closed_loop.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py
       - truckvla/logs
+      - truckvla/loop.py
       - truckvla/metrics.py
       - truckvla/scoring
+      - truckvla/seeds.py
       - truckvla/steering.py
+      - truckvla/timebase.py
       - truckvla/training.py
       - truckvla/world
       - data/models/base
@@ -471,6 +501,7 @@ stages:
       - truckvla/backbones
       - truckvla/baselines.py
       - truckvla/config.py
+      - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
       - truckvla/evaluation.py
@@ -479,8 +510,9 @@ stages:
       - truckvla/logs
       - truckvla/metrics.py
       - truckvla/scoring
+      - truckvla/seeds.py
       - truckvla/steering.py
-      - truckvla/training.py
+      - truckvla/timebase.py
       - truckvla/world
       - data/eval
       - data/sweep

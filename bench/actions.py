@@ -10,7 +10,8 @@ import time
 
 import torch
 
-from truckvla.actions import N_FUTURE, actions_to_trajectory, trajectory_to_actions
+from truckvla.actions import actions_to_trajectory, trajectory_to_actions
+from truckvla.timebase import N_FUTURE
 
 BATCH = 256
 D_FLOOR = 20_000  # trajectories/s the decoder must sustain on a 2-core laptop

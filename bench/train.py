@@ -31,10 +31,11 @@ from host import matmul_gflops  # bench/host.py: the script's own directory is o
 
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import ExpertConfig, load_params
+from truckvla.contexts import TensorContexts
 from truckvla.datasets import window_set_from_rows
 from truckvla.device import describe, torch_device
 from truckvla.expert import ActionExpert
-from truckvla.training import TensorContexts, train_expert, validate
+from truckvla.training import train_expert, validate
 
 TARGET_SHARE = 0.40
 

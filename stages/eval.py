@@ -41,7 +41,7 @@ from stages.runs import load_inputs, peak_rss_mb, split_windows
 from stages.scores import log_test_scores
 from stages.tracking import Tracker, git_commit
 from truckvla.config import Params
-from truckvla.device import describe, torch_device
+from truckvla.device import describe, torch_device, torch_threads
 from truckvla.evaluation import (
     balanced_windows,
     candidate_noise,
@@ -52,7 +52,6 @@ from truckvla.evaluation import (
     window_table,
 )
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
-from truckvla.training import torch_threads
 
 OUT = Path("data/eval")
 METHODS = tuple(m.name for m in CATALOG)  # report order

@@ -31,11 +31,12 @@ from stages.runs import METRICS_FILE, init_from, load_inputs, peak_rss_mb, split
 from stages.scores import selected_metrics
 from stages.tracking import Tracker, git_commit
 from truckvla.config import FVSConfig, Params
-from truckvla.device import describe, torch_device
+from truckvla.contexts import Preloaded
+from truckvla.device import describe, torch_device, torch_threads
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
+from truckvla.loop import VAL_METRIC, NonFiniteLossError
 from truckvla.steer_training import eta_reference, freeze, train_steering, validate_steering
 from truckvla.steering import ARCHS, SteeringSpec, build_steering, n_trainable, steering_specs
-from truckvla.training import VAL_METRIC, NonFiniteLossError, Preloaded, torch_threads
 
 STAGE = "fvs"
 SFT = STEERED_BASE.directory

@@ -29,10 +29,12 @@ from stages.tracking import Tracker, data_hashes, git_commit
 from stages.windows import WindowSource
 from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, read_active, shard_root
 from truckvla.config import EmbedConfig, ExpertConfig, Params, TrainConfig
+from truckvla.contexts import ContextSource
 from truckvla.datasets import WindowSet, WindowTable, read_window_table
 from truckvla.device import describe, torch_device
 from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fingerprint
-from truckvla.training import VAL_METRIC, ContextSource, NonFiniteLossError, train_expert, validate
+from truckvla.loop import VAL_METRIC, NonFiniteLossError
+from truckvla.training import train_expert, validate
 
 WINDOWS = Path("data/windows/windows.parquet")
 MANIFEST = Path("data/splits/manifest.json")

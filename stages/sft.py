@@ -18,8 +18,9 @@ from stages.catalog import SFT_TARGETED, made_by, model
 from stages.common import params, run
 from stages.runs import init_from, load_inputs, split_windows, train_model
 from stages.tracking import Tracker
-from truckvla.actions import N_HISTORY
-from truckvla.training import VAL_METRIC, WithoutImages
+from truckvla.contexts import WithoutImages
+from truckvla.loop import VAL_METRIC
+from truckvla.timebase import N_HISTORY
 
 TRUCK_VAL = SFT_TARGETED.corpus
 STAGE = "sft"

@@ -17,9 +17,8 @@ from stages.runs import METRICS_FILE, init_from, load_inputs, split_windows, tra
 from stages.scores import metrics_on_test
 from stages.tracking import TrackedRun, Tracker
 from truckvla.config import Params
-from truckvla.device import torch_device
+from truckvla.device import torch_device, torch_threads
 from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores
-from truckvla.training import torch_threads
 
 
 def sweep_key(p: Params, data_hash: str) -> str:

@@ -31,11 +31,11 @@ from truckvla.closed_loop import (
     write_mcap,
 )
 from truckvla.config import ParamsError, load_params
+from truckvla.contexts import WithoutImages
 from truckvla.logs.mcap_reader import read_log
 from truckvla.logs.windows import make_windows
 from truckvla.scoring.closed_loop import progress_m, score_drive
 from truckvla.scoring.windows import load_log
-from truckvla.training import WithoutImages
 
 REPO = Path(__file__).resolve().parents[1]
 P = load_params(REPO / "params.yaml", "default")

@@ -8,8 +8,9 @@ import math
 import pytest
 import torch
 
-from truckvla.actions import N_FUTURE, N_HISTORY, actions_to_trajectory
+from truckvla.actions import actions_to_trajectory
 from truckvla.config import ExpertConfig
+from truckvla.contexts import TensorContexts
 from truckvla.datasets import WindowSet
 from truckvla.evaluation import (
     ExpertMethods,
@@ -26,7 +27,7 @@ from truckvla.expert import ActionExpert
 from truckvla.flow import best_of
 from truckvla.metrics import ade
 from truckvla.steering import build_steering, steering_specs
-from truckvla.training import TensorContexts
+from truckvla.timebase import N_FUTURE, N_HISTORY
 
 ECFG = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
 CTX_DIM, CTX_TOKENS = 8, 5

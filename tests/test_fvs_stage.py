@@ -21,10 +21,11 @@ import stages.runs
 from pipeline.dvc import log_path
 from stages.common import StageError
 from truckvla.config import ParamsError, load_params
+from truckvla.contexts import TensorContexts
 from truckvla.expert import load_expert
 from truckvla.steer_training import validate_steering
 from truckvla.steering import PARITY_TOLERANCE, load_steering
-from truckvla.training import TensorContexts, validate
+from truckvla.training import validate
 
 REPO = Path(__file__).resolve().parents[1]
 FVS, FAR = ("fvs-mlp", "fvs-transformer"), ("far-mlp", "far-transformer")

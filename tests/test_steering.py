@@ -17,9 +17,11 @@ from truckvla.config import (
     SteerTrainConfig,
     SteerTransformerConfig,
 )
+from truckvla.contexts import TensorContexts
 from truckvla.datasets import WindowSet
 from truckvla.expert import ActionExpert, CheckpointError
 from truckvla.flow import euler_sample, tau_grid
+from truckvla.seeds import step_generator
 from truckvla.steer_training import eta_reference, steer_loss, train_steering, validate_steering
 from truckvla.steering import (
     PARITY_TOLERANCE,
@@ -46,7 +48,7 @@ from truckvla.steering import (
     steering_specs,
     trajectory_error,
 )
-from truckvla.training import TensorContexts, step_generator, validate
+from truckvla.training import validate
 
 ECFG = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
 CTX_DIM = 8

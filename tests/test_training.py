@@ -10,16 +10,11 @@ import torch
 
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import ExpertConfig, TrainConfig
+from truckvla.contexts import TensorContexts
 from truckvla.datasets import window_set_from_rows
 from truckvla.expert import ActionExpert, CheckpointError, load_expert
-from truckvla.training import (
-    NonFiniteLossError,
-    TensorContexts,
-    batch_indices,
-    lr_factor,
-    train_expert,
-    validate,
-)
+from truckvla.loop import NonFiniteLossError, batch_indices, lr_factor
+from truckvla.training import train_expert, validate
 
 EXPERT = ExpertConfig(d_model=32, n_layers=1, n_heads=4, ffn_mult=2, n_fourier=4, sample_steps=10)
 TRAIN = TrainConfig(
@@ -285,7 +280,7 @@ def test_an_exponential_moving_average_is_what_gets_validated_and_kept(task, tmp
 
 
 def test_without_images_zeroes_every_token_but_the_history_span():
-    from truckvla.training import Preloaded, WithoutImages
+    from truckvla.contexts import Preloaded, WithoutImages
 
     windows, contexts = synthetic(8)
     blind = WithoutImages(contexts, 2)
@@ -303,14 +298,14 @@ def test_a_set_too_large_to_preload_is_read_per_batch_with_the_next_batch_prefet
     """The same run, its contexts read per batch (the next one on a background thread) instead of held
     in memory: the same losses, selection and weights, and every training batch after the first came
     from a prefetch."""
-    import truckvla.training as training
+    import truckvla.contexts as contexts_module
 
     train, val, contexts = task
     cfg = dataclasses.replace(TRAIN, steps=12, val_every=6)
     held = train_expert(e_held := new_expert(), train, val, contexts, cfg, tmp_path / "held", progress=False)
 
     served = {"prefetched": 0, "read": 0}
-    original_read, original_getitem = training.Preloaded._read, training.Preloaded.__getitem__
+    original_read, original_getitem = contexts_module.Preloaded._read, contexts_module.Preloaded.__getitem__
 
     def counting_getitem(self, rows):
         if self.tokens is None and self.window_ids == list(train.window_ids):
@@ -318,9 +313,9 @@ def test_a_set_too_large_to_preload_is_read_per_batch_with_the_next_batch_prefet
             served["prefetched" if hit else "read"] += 1
         return original_getitem(self, rows)
 
-    monkeypatch.setattr(training, "PRELOAD_MAX_BYTES", 0)
-    monkeypatch.setattr(training.Preloaded, "__getitem__", counting_getitem)
-    monkeypatch.setattr(training.Preloaded, "_read", original_read)
+    monkeypatch.setattr(contexts_module, "PRELOAD_MAX_BYTES", 0)
+    monkeypatch.setattr(contexts_module.Preloaded, "__getitem__", counting_getitem)
+    monkeypatch.setattr(contexts_module.Preloaded, "_read", original_read)
     streamed = train_expert(e_streamed := new_expert(), train, val, contexts, cfg, tmp_path / "streamed",
                             progress=False)
     assert streamed.losses == held.losses and streamed.history == held.history

@@ -59,10 +59,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from truckvla.timebase import DT, N_FUTURE, N_HISTORY
+
 __all__ = [
-    "DT",
-    "N_HISTORY",
-    "N_FUTURE",
     "MU_A",
     "SIGMA_A",
     "MU_K",
@@ -73,10 +72,6 @@ __all__ = [
     "trajectory_to_actions",
     "actions_to_trajectory",
 ]
-
-DT = 0.1  # s between poses
-N_HISTORY = 16  # poses t0-1.5 s .. t0
-N_FUTURE = 64  # poses t0+0.1 s .. t0+6.4 s
 
 # Native (passenger-car) action statistics of Alpamayo, kept unchanged for trucks.
 MU_A = 0.0290  # m/s^2

@@ -27,9 +27,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from truckvla.timebase import DT, N_FUTURE
+
 STRAIGHT_YAW_RATE_RAD_S = 1e-6
-N_FUTURE = 64
-DT_S = 0.1
 
 
 def _wrap(a: Tensor) -> Tensor:
@@ -69,7 +69,7 @@ def ctrv_estimate(history: Tensor, t_history: Tensor) -> tuple[Tensor, Tensor]:
     return _median_last(speed), _median_last(dyaw / dt)
 
 
-def ctrv_propagate(speed: Tensor, yaw_rate: Tensor, n_future: int = N_FUTURE, dt: float = DT_S) -> Tensor:
+def ctrv_propagate(speed: Tensor, yaw_rate: Tensor, n_future: int = N_FUTURE, dt: float = DT) -> Tensor:
     """Closed-form CTRV poses from the origin (yaw 0) at t = dt .. n_future * dt.
 
     speed (m/s), yaw_rate (rad/s): broadcastable [...] -> [..., n_future, 3] (x, y, yaw).
@@ -88,7 +88,7 @@ def ctrv_propagate(speed: Tensor, yaw_rate: Tensor, n_future: int = N_FUTURE, dt
 
 
 def ctrv_predict(
-    history: Tensor, t_history: Tensor, n_future: int = N_FUTURE, dt: float = DT_S
+    history: Tensor, t_history: Tensor, n_future: int = N_FUTURE, dt: float = DT
 ) -> Tensor:
     """CTRV prediction in the last history pose's frame.
 

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import torch
 
-from truckvla.actions import N_FUTURE, N_HISTORY, estimate_v0
+from truckvla.actions import estimate_v0
 from truckvla.backbones import decode_image, history_tokens
 from truckvla.baselines import ctrv_predict
 from truckvla.cache import OnlineContext
@@ -41,15 +41,16 @@ from truckvla.datasets import WindowSet
 from truckvla.evaluation import ExpertMethods
 from truckvla.logs.mcap_reader import RawLog
 from truckvla.logs.topics import CAMERAS, DEFAULT_TOPICS
-from truckvla.logs.windows import POSE_DT, camera_frames, to_frame, window_poses
+from truckvla.logs.windows import camera_frames, to_frame, window_poses
 from truckvla.scoring.tracker import STATE, InitialState, PathTracker, advance, local_to_world
-from truckvla.training import step_generator
+from truckvla.seeds import step_generator
+from truckvla.timebase import DT, N_FUTURE, N_HISTORY
 from truckvla.world.cameras import CameraRig, DriveRenderer
 from truckvla.world.driver import EgoState
 from truckvla.world.mcap_writer import DEFAULT_START_NS, write_drive_mcap
 from truckvla.world.road import to_road
 from truckvla.world.scenarios import make_scenario
-from truckvla.world.simulate import DT, World
+from truckvla.world.simulate import World
 from truckvla.world.traffic import EgoView
 from truckvla.world.types import Actor, Drive, Road, ScenarioSpec, StaticObject
 
@@ -102,8 +103,8 @@ class ConstantVelocity(Planner):
 
     def plan(self, obs: Observation, timings: dict[str, float]) -> np.ndarray:
         h = obs.history
-        v = float(np.hypot(*(h[-1, :2] - h[-6, :2]))) / (5 * POSE_DT)
-        t = np.arange(1, N_FUTURE + 1) * POSE_DT
+        v = float(np.hypot(*(h[-1, :2] - h[-6, :2]))) / (5 * DT)
+        t = np.arange(1, N_FUTURE + 1) * DT
         return np.stack([v * t, np.zeros_like(t), np.zeros_like(t)], 1)
 
 
@@ -115,7 +116,7 @@ class CTRVPlanner(Planner):
 
     def plan(self, obs: Observation, timings: dict[str, float]) -> np.ndarray:
         history = torch.as_tensor(obs.history, dtype=torch.float64)[None]
-        t_history = (torch.arange(-(len(obs.history) - 1), 1, dtype=torch.float64) * POSE_DT)[None]
+        t_history = (torch.arange(-(len(obs.history) - 1), 1, dtype=torch.float64) * DT)[None]
         return ctrv_predict(history, t_history)[0].numpy()
 
 

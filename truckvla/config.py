@@ -19,6 +19,8 @@ from typing import Any, Literal
 
 import yaml
 
+from truckvla.timebase import N_FUTURE, N_HISTORY, RATE_HZ
+
 PROFILES = ("smoke", "default", "paper")
 DEVICE_SPEC = re.compile(r"auto|cpu|cuda(:\d+)?")  # compute.device
 
@@ -125,15 +127,17 @@ class TopicsConfig:
 @dataclass(frozen=True)
 class WindowConfig:
     rate_hz: float  # prediction windows per second of log (the paper evaluates at 1 Hz)
-    history: int  # history poses at 10 Hz ending at t0
-    future: int  # future poses at 0.1 s after t0
+    history: int  # history poses ending at t0: must be truckvla.timebase.N_HISTORY
+    future: int  # future poses after t0: must be truckvla.timebase.N_FUTURE
     frame_offsets_s: tuple[float, ...]  # camera frames per window, relative to t0 (nearest at or before)
     max_gap_s: float  # longest tolerated gap between logged poses, or age of a camera frame
 
     def __post_init__(self):
         _positive("rate_hz", self.rate_hz)
-        _positive("history", self.history)
-        _positive("future", self.future)
+        for key, fixed in (("history", N_HISTORY), ("future", N_FUTURE)):
+            if getattr(self, key) != fixed:
+                raise ValueError(f"{key}: the action space has {fixed} poses here (truckvla.timebase), "
+                                 f"got {getattr(self, key)}; set it to {fixed}")
         _positive("max_gap_s", self.max_gap_s)
         if any(o > 0 for o in self.frame_offsets_s):
             raise ValueError("frame_offsets_s: offsets must be <= 0 (frames at or before t0)")
@@ -207,33 +211,28 @@ def _check_val_early(steps_list: tuple[int, ...], steps: int) -> None:
         raise ValueError(f"val_early: steps must lie in (0, steps={steps}), got {bad}")
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run of the expert (truckvla.training): optimizer, schedule, budget, validation."""
+@dataclass(frozen=True, kw_only=True)
+class LoopConfig:
+    """What every training loop shares (truckvla.loop): optimizer, schedule, budget, batches, validation."""
 
-    steps: int  # the update budget: optimizer steps of the run (the same for every SFT and sweep run)
+    steps: int  # the update budget: optimizer steps of the run (the same for every run of a stage)
     batch_size: int  # windows per step
     lr: float  # peak AdamW learning rate
-    weight_decay: float  # AdamW decoupled weight decay
+    weight_decay: float  # AdamW decoupled weight decay (matrices only)
     warmup_steps: int  # linear warm-up from 0, then cosine decay to min_lr_ratio * lr at `steps`
     min_lr_ratio: float  # floor of the cosine schedule, as a share of lr
     grad_clip: float  # max global gradient norm; 0 disables clipping
-    tau_beta: float  # flow times 0.999 (1 - u), u ~ Beta(tau_beta, 1): 1 = uniform, > 1 more near the noise
     val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
     val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
     val_samples: int  # seeded noise draws per validation window (ADE averaged over them)
-    checkpoint_every: int  # write the resumable last checkpoint every n steps (and at the end)
     seed: int  # step s's batch, noise and flow times come from (seed, s): resumable, reproducible
     val_seed: int  # seed of the fixed validation noise (the same for every model: matched noise)
     threads: int  # torch CPU threads; 0 = one per core
-    ema_decay: float = 0.0  # validate/keep an exponential moving average of the weights; 0 = off
     val_early: tuple[int, ...] = ()  # also validate after these steps (selection inside a short curve)
 
     def __post_init__(self):
-        if not 0 <= self.ema_decay < 1:
-            raise ValueError(f"ema_decay: must be in [0, 1), got {self.ema_decay}")
         _check_val_early(self.val_early, self.steps)
-        for name in ("steps", "batch_size", "lr", "tau_beta", "val_every", "val_samples", "checkpoint_every"):
+        for name in ("steps", "batch_size", "lr", "val_every", "val_samples"):
             _positive(name, getattr(self, name))
         for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
             _non_negative(name, getattr(self, name))
@@ -241,6 +240,22 @@ class TrainConfig:
             raise ValueError(f"min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
         if self.warmup_steps >= self.steps:
             raise ValueError(f"warmup_steps: must be < steps={self.steps}, got {self.warmup_steps}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig(LoopConfig):
+    """One training run of the expert (truckvla.training)."""
+
+    tau_beta: float  # flow times 0.999 (1 - u), u ~ Beta(tau_beta, 1): 1 = uniform, > 1 more near the noise
+    checkpoint_every: int  # write the resumable last checkpoint every n steps (and at the end)
+    ema_decay: float = 0.0  # validate/keep an exponential moving average of the weights; 0 = off
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay: must be in [0, 1), got {self.ema_decay}")
+        for name in ("tau_beta", "checkpoint_every"):
+            _positive(name, getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -317,35 +332,10 @@ class SteerTransformerConfig:
             raise ValueError(f"heads: must divide width={self.width}, got {self.heads}")
 
 
-@dataclass(frozen=True)
-class SteerTrainConfig:
-    """The update budget and optimizer shared by all four Stage II models (truckvla.steer_training)."""
-
-    steps: int  # optimizer steps of every model
-    batch_size: int  # windows per step (each: one frozen and one steered rollout from the same noise)
-    lr: float  # peak AdamW learning rate
-    weight_decay: float  # AdamW decoupled weight decay (matrices only)
-    warmup_steps: int  # linear warm-up, then cosine decay to min_lr_ratio * lr
-    min_lr_ratio: float
-    grad_clip: float  # max global gradient norm; 0 disables clipping
-    val_every: int  # validate (seeded-noise ADE@6.4s) every n steps, plus at the start and the end
-    val_max_windows: int  # validation windows, evenly spread over the val scenarios; 0 = all
-    val_samples: int  # seeded noise draws per validation window (ADE averaged over them)
-    seed: int  # step s's batch and noise come from (seed, s); the same for all four models
-    val_seed: int  # seed of the fixed validation noise (matched across SFT, FVS and the residuals)
-    threads: int  # torch CPU threads; 0 = one per core
-    val_early: tuple[int, ...] = ()
-
-    def __post_init__(self):
-        _check_val_early(self.val_early, self.steps)
-        for name in ("steps", "batch_size", "lr", "val_every", "val_samples"):
-            _positive(name, getattr(self, name))
-        for name in ("weight_decay", "warmup_steps", "grad_clip", "val_max_windows", "threads"):
-            _non_negative(name, getattr(self, name))
-        if not 0 <= self.min_lr_ratio <= 1:
-            raise ValueError(f"min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
-        if self.warmup_steps >= self.steps:
-            raise ValueError(f"warmup_steps: must be < steps={self.steps}, got {self.warmup_steps}")
+@dataclass(frozen=True, kw_only=True)
+class SteerTrainConfig(LoopConfig):
+    """The update budget and optimizer shared by all four Stage II models (truckvla.steer_training); each
+    step's windows get one frozen and one steered rollout from the same noise."""
 
 
 @dataclass(frozen=True)
@@ -484,7 +474,7 @@ class ClosedLoopConfig:
 
     def __post_init__(self):
         _positive("replan_hz", self.replan_hz)
-        steps = 10.0 / self.replan_hz  # log-rate steps per plan
+        steps = RATE_HZ / self.replan_hz  # log-rate steps per plan
         if abs(steps - round(steps)) > 1e-9 or not 1 <= round(steps) <= 64:
             raise ValueError(f"replan_hz: must be 10 / n Hz for a whole number n of 0.1 s steps in 1..64 "
                              f"(a plan is 6.4 s), e.g. 2.0 or 1.0; got {self.replan_hz}")
@@ -494,7 +484,7 @@ class ClosedLoopConfig:
 
     @property
     def steps_per_plan(self) -> int:
-        return round(10.0 / self.replan_hz)
+        return round(RATE_HZ / self.replan_hz)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ import pyarrow.parquet as pq
 import torch
 from torch import Tensor
 
-from truckvla.actions import N_FUTURE, N_HISTORY, estimate_v0, trajectory_to_actions
+from truckvla.actions import estimate_v0, trajectory_to_actions
+from truckvla.timebase import N_FUTURE, N_HISTORY
 
 COLUMNS = ["window_id", "scenario_id", "corpus", "family", "vehicle", "t0", "history", "future"]
 

@@ -3,8 +3,8 @@ of a CPU run and a GPU run of the same seeds equal to float tolerance.
 
 * Every random draw (training noise, flow times, validation and evaluation noise) is made on the CPU by
   a seeded ``torch.Generator`` and then moved (:func:`randn`), so both devices see the same noise.
-* Contexts are loaded onto the device once per window set (``training.Preloaded``) when they fit
-  ``training.PRELOAD_MAX_BYTES`` (the default profile's do), else read per batch with the next batch
+* Contexts are loaded onto the device once per window set (``contexts.Preloaded``) when they fit
+  ``contexts.PRELOAD_MAX_BYTES`` (the default profile's do), else read per batch with the next batch
   prefetched on a thread into pinned memory.
 * Checkpoints and results are moved back to the CPU before they are written.
 * ``compute.amp`` turns on bf16 autocast for forward passes on CUDA; it changes the numbers at bf16
@@ -13,8 +13,9 @@ of a CPU run and a GPU run of the same seeds equal to float tolerance.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from functools import cache
 from pathlib import Path
 
@@ -90,3 +91,14 @@ def device_of(module: torch.nn.Module) -> torch.device:
     for t in (*module.parameters(), *module.buffers()):
         return t.device
     return torch.device("cpu")
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run the block on `n` torch CPU threads (0 = one per core), restoring the count afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n or os.cpu_count() or 1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -19,15 +19,17 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from truckvla.actions import DT, N_FUTURE, N_HISTORY, actions_to_trajectory
+from truckvla.actions import actions_to_trajectory
 from truckvla.baselines import ctrv_predict
+from truckvla.contexts import ContextSource, WithoutImages
 from truckvla.datasets import WindowSet
 from truckvla.device import autocast, device_of
 from truckvla.expert import ActionExpert, ContextMemory
 from truckvla.flow import euler_sample
 from truckvla.metrics import aggregate_windows, mean_std, oracle_metrics, per_scenario_means, window_metrics
+from truckvla.seeds import step_generator
 from truckvla.steering import FinalActionResidual, FlowVelocitySteering, SteeringHook, final_state
-from truckvla.training import ContextSource, WithoutImages, step_generator
+from truckvla.timebase import DT, N_FUTURE, N_HISTORY
 
 ROLLOUT_ROWS = 64  # rollouts per expert call: ~4k action tokens stay in cache on a CPU (bench/sample.py)
 NOISE_STREAM = 0x7E57  # keeps test noise apart from the training and validation streams

@@ -68,9 +68,10 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from truckvla.actions import N_FUTURE, N_HISTORY, NATIVE_NORM
+from truckvla.actions import NATIVE_NORM
 from truckvla.backbones.base import history_from_tokens
 from truckvla.config import ExpertConfig
+from truckvla.timebase import DT, N_FUTURE, N_HISTORY
 
 ACTION_DIM = 2
 PRIOR_FIT_POSES = 10  # the last 1.0 s of history: the prior's yaw rate is their least-squares slope
@@ -304,7 +305,7 @@ def turn_rate_prior(poses: Tensor, horizon: int = N_FUTURE) -> Tensor:
     """The constant-turn-rate, constant-velocity plan in the action space, [B, horizon, 2] normalized:
     acceleration 0 and the curvature yaw_rate / max(v0, PRIOR_MIN_SPEED), the yaw rate being the
     least-squares slope of the last PRIOR_FIT_POSES history yaws. poses [B, 16, 4] (x, y, yaw, speed)."""
-    t = torch.arange(PRIOR_FIT_POSES, dtype=poses.dtype, device=poses.device) * 0.1
+    t = torch.arange(PRIOR_FIT_POSES, dtype=poses.dtype, device=poses.device) * DT
     t = t - t.mean()
     yaw_rate = (poses[:, -PRIOR_FIT_POSES:, 2] * t).sum(1) / t.square().sum()
     curvature = yaw_rate / poses[:, -1, 3].abs().clamp(min=PRIOR_MIN_SPEED)

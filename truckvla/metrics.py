@@ -2,14 +2,14 @@
 
 Frames and units
 ----------------
-Every trajectory is a sequence of future poses at ``DT_S`` = 0.1 s steps (t0+0.1 .. t0+6.4 s for the
+Every trajectory is a sequence of future poses at ``DT`` = 0.1 s steps (t0+0.1 .. t0+6.4 s for the
 64-pose convention) in the t0 vehicle (VCP) frame: x forward, y left, metres; yaw counter-clockwise,
 radians. Tensors are shaped ``[..., T, D]`` with ``D >= 2`` (x, y[, yaw]); the leading ``...`` are
 windows (any batch shape). Candidate sets add a ``K`` axis just before ``T``: ``[..., K, T, D]``.
 
 Horizons
 --------
-A horizon ``H`` seconds covers the first ``round(H / 0.1)`` poses: 1 s -> 10 poses, 3 s -> 30,
+A horizon ``H`` seconds covers the first ``round(H / DT)`` poses: 1 s -> 10 poses, 3 s -> 30,
 6.4 s -> 64. ADE@H is the mean Euclidean position error over those poses, FDE@H the error at the last.
 
 Per-window metric keys (all per window, metres unless noted)
@@ -37,7 +37,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-DT_S = 0.1
+from truckvla.timebase import DT
+
 HORIZONS_S = (1.0, 3.0, 6.4)
 FINAL_HORIZON_S = HORIZONS_S[-1]
 
@@ -63,7 +64,7 @@ ORACLE_METRIC_KEYS = (
 # --------------------------------------------------------------------------------------------- helpers
 
 
-def horizon_steps(horizon_s: float, n_poses: int | None = None, dt: float = DT_S) -> int:
+def horizon_steps(horizon_s: float, n_poses: int | None = None, dt: float = DT) -> int:
     """Number of poses through ``horizon_s`` seconds: ``round(horizon_s / dt)``.
 
     Raises ValueError if it is below 1 or (when ``n_poses`` is given) above ``n_poses``.

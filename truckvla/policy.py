@@ -24,14 +24,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from truckvla.actions import N_FUTURE, estimate_v0
+from truckvla.actions import estimate_v0
 from truckvla.backbones import build_backbone
 from truckvla.config import EmbedConfig
+from truckvla.contexts import TensorContexts
 from truckvla.datasets import WindowSet
 from truckvla.evaluation import ExpertMethods
 from truckvla.expert import CheckpointError, load_expert
 from truckvla.steering import load_steering
-from truckvla.training import TensorContexts
+from truckvla.timebase import N_FUTURE
 
 POLICY_FILE = "policy.json"
 KINDS = ("expert", "fvs", "far")

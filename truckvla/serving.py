@@ -21,12 +21,12 @@ import mlflow.pyfunc
 import numpy as np
 import torch
 
-from truckvla.actions import N_FUTURE, N_HISTORY
 from truckvla.backbones import ImageError, decode_image
 from truckvla.backbones.base import N_FRAMES
 from truckvla.evaluation import window_noise
 from truckvla.logs.topics import CAMERAS
 from truckvla.policy import Policy
+from truckvla.timebase import N_FUTURE, N_HISTORY
 
 IMAGE_COLUMNS = tuple(f"{camera}_{j}" for camera in CAMERAS for j in range(N_FRAMES))
 HISTORY = "history"

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -37,11 +36,26 @@ from torch import Tensor
 
 from truckvla.actions import actions_to_trajectory
 from truckvla.config import FVSConfig
+from truckvla.contexts import ContextSource, Preloaded
 from truckvla.datasets import WindowSet
-from truckvla.device import autocast, device_of, randn
+from truckvla.device import autocast, device_of, randn, torch_threads
 from truckvla.expert import ActionExpert, ContextMemory
 from truckvla.flow import euler_sample
+from truckvla.loop import (
+    VAL_BATCH,
+    VAL_METRIC,
+    BestState,
+    MetricSink,
+    NonFiniteLossError,
+    apply_lr,
+    batch_indices,
+    make_optimizer,
+    optimizer_step,
+    val_noise,
+    validation_due,
+)
 from truckvla.metrics import ade, fde, scenario_equal_mean
+from truckvla.seeds import step_generator
 from truckvla.steering import (
     FinalActionResidual,
     FlowVelocitySteering,
@@ -59,25 +73,8 @@ from truckvla.steering import (
     steering_objective,
     trajectory_error,
 )
-from truckvla.training import (
-    VAL_BATCH,
-    VAL_METRIC,
-    BestState,
-    ContextSource,
-    NonFiniteLossError,
-    Preloaded,
-    _optimizer,
-    _val_noise,
-    apply_lr,
-    batch_indices,
-    optimizer_step,
-    step_generator,
-    torch_threads,
-    validation_due,
-)
 
 Module = FlowVelocitySteering | FinalActionResidual
-MetricSink = Callable[[dict[str, float], int], None]
 PROBE_WINDOWS = 64
 _PROBE_PURPOSE, _STATS_PURPOSE = 11, 12
 
@@ -163,7 +160,7 @@ def validate_steering(expert: ActionExpert, module: Module | None, windows: Wind
     if module is not None:
         module.eval()
     expert.eval()
-    noise = _val_noise(len(windows), samples, expert.horizon, seed).to(device)
+    noise = val_noise(len(windows), samples, expert.horizon, seed).to(device)
     per_batch = max(VAL_BATCH // samples, 1)
     ades, fdes = [], []
     for start in range(0, len(windows), per_batch):
@@ -286,7 +283,7 @@ def _train(module, expert, train, val, contexts, cfg, out_dir, reference, init_v
     train_ctx = Preloaded(contexts, train.window_ids, device=device)
     val_ctx = Preloaded(contexts, val.window_ids, device=device)
     probe = _Probe(expert, train, train_ctx, tc.seed)
-    opt = _optimizer(module, tc)  # the shared AdamW setup (duck-typed: lr, weight_decay)
+    opt = make_optimizer(module.parameters(), tc)
 
     def evaluate(step: int, first: dict | None = None) -> dict:
         metrics = dict(first) if first is not None else validate_steering(

@@ -53,9 +53,10 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from truckvla.actions import N_FUTURE, actions_to_trajectory
+from truckvla.actions import actions_to_trajectory
 from truckvla.expert import ACTION_DIM, ActionExpert, CheckpointError, ContextMemory, fourier_features
 from truckvla.flow import SampleResult, euler_sample
+from truckvla.timebase import N_FUTURE
 
 Kind = Literal["fvs", "far"]
 Arch = Literal["mlp", "transformer"]

@@ -21,8 +21,9 @@
 * a non-finite loss or gradient stops the run with :class:`NonFiniteLossError` naming the step and
   the batch's window ids; the state before that step is written as the last good checkpoint.
 
-Contexts come from any :class:`ContextSource` (the embed cache, or :class:`TensorContexts` in tests);
-the windows a run needs are read once up front when they fit in ``PRELOAD_MAX_BYTES``.
+Contexts come from any :class:`truckvla.contexts.ContextSource` (the embed cache, or ``TensorContexts`` in
+tests); the windows a run needs are read once up front when they fit in ``PRELOAD_MAX_BYTES``. The loop
+kit (optimizer, schedule, batches, selection) is truckvla.loop's, shared with Stage II.
 """
 
 from __future__ import annotations
@@ -30,16 +31,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import threading
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Protocol
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -47,126 +42,29 @@ from torch import Tensor
 from tqdm import tqdm
 
 from truckvla.actions import actions_to_trajectory
-from truckvla.config import SteerTrainConfig, TrainConfig
+from truckvla.config import TrainConfig
+from truckvla.contexts import ContextSource, Preloaded
 from truckvla.datasets import WindowSet
-from truckvla.device import autocast, device_of, randn
+from truckvla.device import autocast, device_of, randn, torch_threads
 from truckvla.expert import ActionExpert, CheckpointError, check_state_fits, save_expert, state_fingerprint
 from truckvla.flow import best_of, cfm_loss, sample_tau
+from truckvla.loop import (
+    VAL_BATCH,
+    VAL_METRIC,
+    BatchStream,
+    BestState,
+    MetricSink,
+    NonFiniteLossError,
+    apply_lr,
+    make_optimizer,
+    optimizer_step,
+    val_noise,
+    validation_due,
+)
 from truckvla.metrics import ade, fde, scenario_equal_mean
+from truckvla.seeds import derive_seed, step_generator
 
-_READ_LOCK = threading.Lock()  # one reader of a context source at a time (Preloaded.prefetch)
-PRELOAD_MAX_BYTES = 1 << 30  # contexts of a run up to 1 GiB are held in memory, else read per batch
-VAL_BATCH = 64  # windows per validation forward
 LAST = "last"
-VAL_METRIC = "ade@6.4s"
-
-MetricSink = Callable[[dict[str, float], int], None]
-
-__all__ = [
-    "ContextSource",
-    "NonFiniteLossError",
-    "TensorContexts",
-    "BestState",
-    "Preloaded",
-    "apply_lr",
-    "optimizer_step",
-    "TrainResult",
-    "WithoutImages",
-    "lr_factor",
-    "batch_indices",
-    "step_generator",
-    "validate",
-    "train_expert",
-    "VAL_METRIC",
-]
-
-
-class ContextSource(Protocol):
-    """Random access to cached context tokens (truckvla.cache.ContextCache satisfies it)."""
-
-    @property
-    def n_tokens(self) -> int: ...
-
-    @property
-    def dim(self) -> int: ...
-
-    def __contains__(self, window_id: str) -> bool: ...
-
-    def get(self, window_ids: Sequence[str]) -> Tensor:
-        """[len(window_ids), n_tokens, dim] float32."""
-        ...
-
-
-class TensorContexts:
-    """An in-memory ContextSource over a [N, M, C] tensor (tests, benchmarks)."""
-
-    def __init__(self, window_ids: Sequence[str], tokens: Tensor):
-        if tokens.dim() != 3 or tokens.shape[0] != len(window_ids):
-            raise ValueError(f"tokens must be [{len(window_ids)}, M, C], got {tuple(tokens.shape)}")
-        self._row = {w: i for i, w in enumerate(window_ids)}
-        self._tokens = tokens.float()
-        self.window_ids = list(window_ids)
-
-    @property
-    def n_tokens(self) -> int:
-        return self._tokens.shape[1]
-
-    @property
-    def dim(self) -> int:
-        return self._tokens.shape[2]
-
-    def __contains__(self, window_id: str) -> bool:
-        return window_id in self._row
-
-    def get(self, window_ids: Sequence[str]) -> Tensor:
-        try:
-            rows = [self._row[w] for w in window_ids]
-        except KeyError as e:
-            raise KeyError(f"window {e.args[0]} is not in the context source") from None
-        return self._tokens[rows]
-
-
-class _View:
-    """A ContextSource over another one (`source`): the same token count and width."""
-
-    source: ContextSource
-
-    @property
-    def n_tokens(self) -> int:
-        return self.source.n_tokens
-
-    @property
-    def dim(self) -> int:
-        return self.source.dim
-
-
-class WithoutImages(_View):
-    """A ContextSource with every token but the history span (the last `history` tokens) zeroed: the
-    vision ablation (evaluate a model blind) and the history-only models (train one blind)."""
-
-    def __init__(self, source: ContextSource, history: int):
-        if not 0 < history < source.n_tokens:
-            raise ValueError(f"history span of {history} tokens does not fit a context of {source.n_tokens}")
-        self.source, self.history = source, history
-
-    def __contains__(self, window_id: str) -> bool:
-        return window_id in self.source
-
-    def get(self, window_ids: Sequence[str]) -> Tensor:
-        z = self.source.get(window_ids).clone()
-        z[:, : -self.history] = 0.0
-        return z
-
-
-class NonFiniteLossError(RuntimeError):
-    """The loss or gradient became NaN/Inf; the run stopped with its last good checkpoint kept."""
-
-    def __init__(self, step: int, window_ids: Sequence[str], what: str, checkpoint: Path | None):
-        self.step, self.window_ids, self.checkpoint = step, list(window_ids), checkpoint
-        kept = f"; last good checkpoint (state before step {step}): {checkpoint}" if checkpoint else ""
-        super().__init__(
-            f"non-finite {what} at step {step}; batch windows: {', '.join(self.window_ids)}{kept}"
-        )
 
 
 @dataclass
@@ -183,177 +81,6 @@ class TrainResult:
 
     def steps_per_s(self, steps: int) -> float:
         return steps / self.train_s if self.train_s else math.nan
-
-
-# ------------------------------------------------------------------------------------ schedule & data
-
-
-def lr_factor(step: int, cfg: TrainConfig) -> float:
-    """Multiplier of cfg.lr at (0-based) step: linear warm-up, then cosine to min_lr_ratio."""
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    span = max(cfg.steps - cfg.warmup_steps, 1)
-    progress = min((step - cfg.warmup_steps) / span, 1.0)
-    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
-def _seed(*parts: int) -> int:
-    digest = hashlib.blake2b(":".join(map(str, parts)).encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
-
-
-def step_generator(seed: int, step: int, purpose: int = 0) -> torch.Generator:
-    """The generator of one step's noise and flow times: a pure function of (seed, step)."""
-    return torch.Generator().manual_seed(_seed(seed, step, purpose))
-
-
-class _BatchStream:
-    """Window positions of step s: [s*B, (s+1)*B) of concatenated per-epoch permutations."""
-
-    def __init__(self, n: int, batch_size: int, seed: int):
-        self.n, self.b, self.seed = n, batch_size, seed
-        self._perms: dict[int, Tensor] = {}
-
-    def _perm(self, epoch: int) -> Tensor:
-        if epoch not in self._perms:
-            if len(self._perms) > 4:
-                self._perms.pop(min(self._perms))
-            gen = torch.Generator().manual_seed(_seed(self.seed, epoch, 1))
-            self._perms[epoch] = torch.randperm(self.n, generator=gen)
-        return self._perms[epoch]
-
-    def __call__(self, step: int) -> Tensor:
-        pos = torch.arange(step * self.b, (step + 1) * self.b)
-        epochs, offsets = pos // self.n, pos % self.n
-        out = torch.empty(self.b, dtype=torch.long)
-        for e in epochs.unique().tolist():
-            sel = epochs == e
-            out[sel] = self._perm(e)[offsets[sel]]
-        return out
-
-
-def batch_indices(step: int, n: int, batch_size: int, seed: int) -> Tensor:
-    """The training-set rows of step `step` (see _BatchStream); deterministic."""
-    return _BatchStream(n, batch_size, seed)(step)
-
-
-class Preloaded(_View):
-    """The contexts of one window set, read once into one tensor when they fit PRELOAD_MAX_BYTES (else
-    read per batch from the source): by position (``ctx[rows]``) or by window id (``ctx.get(ids)``, so
-    it is a ContextSource too). Every training loop (experts, FVS, residuals) reads contexts through it.
-    The tokens live on `device` (read once, so no batch is copied per step). A set too large to preload
-    is read per batch, and :meth:`prefetch` reads the next batch on a background thread (into pinned
-    memory for a GPU) while the current one computes."""
-
-    def __init__(self, source: ContextSource, window_ids: Sequence[str], chunk: int = 512,
-                 device: torch.device | str = "cpu"):
-        self.source, self.window_ids, self.device = source, list(window_ids), torch.device(device)
-        self._row = {w: i for i, w in enumerate(self.window_ids)}
-        nbytes = len(self.window_ids) * source.n_tokens * source.dim * 4
-        self.tokens: Tensor | None = None
-        if nbytes <= PRELOAD_MAX_BYTES:
-            parts = [
-                source.get(self.window_ids[i : i + chunk]) for i in range(0, len(self.window_ids), chunk)
-            ]
-            tokens = torch.cat(parts).float() if parts else torch.zeros(0, source.n_tokens, source.dim)
-            self.tokens = tokens.to(self.device, non_blocking=True)
-        self._next: tuple[list[int], Future] | None = None
-        self._reader: ThreadPoolExecutor | None = None
-
-    def _read(self, rows: list[int]) -> Tensor:
-        with _READ_LOCK:  # sources (the cache's resident shards, an online backbone) are not thread-safe
-            batch = self.source.get([self.window_ids[i] for i in rows]).float()
-        return batch.pin_memory() if self.device.type == "cuda" else batch
-
-    def prefetch(self, rows: Tensor) -> None:
-        """Start reading `rows` (the next batch) in the background; a no-op when everything is preloaded."""
-        if self.tokens is not None:
-            return
-        self._reader = self._reader or ThreadPoolExecutor(1, thread_name_prefix="prefetch")
-        wanted = rows.tolist()
-        self._next = (wanted, self._reader.submit(self._read, wanted))
-
-    def __contains__(self, window_id: str) -> bool:
-        return window_id in self._row
-
-    def __getitem__(self, rows: Tensor) -> Tensor:
-        if self.tokens is not None:
-            return self.tokens[rows]
-        wanted = rows.tolist()
-        if self._next is not None and self._next[0] == wanted:
-            batch, self._next = self._next[1].result(), None
-        else:
-            batch = self._read(wanted)
-        return batch.to(self.device, non_blocking=True)
-
-    def get(self, window_ids: Sequence[str]) -> Tensor:
-        try:
-            rows = torch.tensor([self._row[w] for w in window_ids], dtype=torch.long)
-        except KeyError as e:
-            raise KeyError(f"window {e.args[0]} was not preloaded") from None
-        return self[rows]
-
-
-# ------------------------------------------------------------------------------------------ the step
-
-
-def validation_due(done: int, cfg: TrainConfig | SteerTrainConfig) -> bool:
-    """Whether a run validates after `done` updates: every val_every, at val_early and at the end."""
-    return done % cfg.val_every == 0 or done == cfg.steps or done in cfg.val_early
-
-
-def apply_lr(opt: torch.optim.Optimizer, cfg: TrainConfig, step: int) -> float:
-    """Set the learning rate of (0-based) `step` (warm-up + cosine, :func:`lr_factor`); returns it."""
-    lr = cfg.lr * lr_factor(step, cfg)
-    for group in opt.param_groups:
-        group["lr"] = lr
-    return lr
-
-
-def optimizer_step(
-    opt: torch.optim.Optimizer, parameters: Sequence[Tensor], loss: Tensor, grad_clip: float
-) -> tuple[str | None, Tensor | None]:
-    """Backpropagate `loss`, clip the global gradient norm to `grad_clip` (0: no clipping) and step.
-    Returns (None, grad norm), or (what was non-finite, ...) without stepping: the caller stops the run
-    with NonFiniteLossError, its weights still those before this step."""
-    if not torch.isfinite(loss):
-        return "loss", None
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, grad_clip if grad_clip > 0 else math.inf)
-    if not torch.isfinite(grad_norm):
-        return "gradient norm", grad_norm
-    opt.step()
-    return None, grad_norm
-
-
-class BestState:
-    """Checkpoint selection: the weights of the lowest validation ADE@6.4s so far (ties: the earlier)."""
-
-    def __init__(self, module: torch.nn.Module, step: int, metrics: dict[str, float]):
-        self.step, self.metrics = step, metrics
-        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
-
-    @classmethod
-    def restore(cls, step: int, metrics: dict[str, float], state: dict[str, Tensor]) -> BestState:
-        best = cls.__new__(cls)
-        best.step, best.metrics, best.state = step, metrics, state
-        return best
-
-    def offer(self, module: torch.nn.Module, step: int, metrics: dict[str, float]) -> bool:
-        """Keep `module`'s weights if `metrics` is the new best; returns whether it was."""
-        if metrics[VAL_METRIC] >= self.metrics[VAL_METRIC]:
-            return False
-        self.step, self.metrics = step, metrics
-        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
-        return True
-
-
-# ------------------------------------------------------------------------------------------ validation
-
-
-def _val_noise(n: int, samples: int, horizon: int, seed: int) -> Tensor:
-    return torch.randn(n, samples, horizon, 2, generator=torch.Generator().manual_seed(seed))
 
 
 @torch.no_grad()
@@ -377,8 +104,8 @@ def validate(
         contexts = Preloaded(contexts, windows.window_ids, device=device)
     was_training = expert.training
     expert.eval()
-    noise = _val_noise(len(windows), samples, expert.horizon, seed).to(device)
-    fm_gen = torch.Generator().manual_seed(_seed(seed, 2))
+    noise = val_noise(len(windows), samples, expert.horizon, seed).to(device)
+    fm_gen = torch.Generator().manual_seed(derive_seed(seed, 2))
     eps = randn((len(windows), expert.horizon, 2), fm_gen, device)
     tau = sample_tau(len(windows), fm_gen, beta=1.0, device=device)  # uniform
     ades, fdes, fm = [], [], 0.0
@@ -404,17 +131,8 @@ def validate(
     return out
 
 
+
 # --------------------------------------------------------------------------------------- checkpoints
-
-
-def _optimizer(expert: ActionExpert, cfg: TrainConfig) -> torch.optim.AdamW:
-    decay = [p for p in expert.parameters() if p.dim() >= 2]
-    no_decay = [p for p in expert.parameters() if p.dim() < 2]
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    try:  # the fused kernel is several times cheaper than the per-tensor loop on CPU
-        return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
 
 
 @cache
@@ -530,16 +248,7 @@ class _EMA:
 
 # ------------------------------------------------------------------------------------------ the loop
 
-
-@contextmanager
-def torch_threads(n: int):
-    """Run the block on `n` torch CPU threads (0 = one per core), restoring the count afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n or os.cpu_count() or 1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+# ------------------------------------------------------------------------------------------ the loop
 
 
 def train_expert(
@@ -609,10 +318,10 @@ def _train(
     fingerprint = _fingerprint(expert, cfg, train, val, f"{init}:{init_fp}", fingerprint_extra)
     expert.to(device)
     train, val = train.to(device), val.to(device)
-    opt = _optimizer(expert, cfg)
+    opt = make_optimizer(expert.parameters(), cfg)
     train_ctx = Preloaded(contexts, train.window_ids, device=device)
     val_ctx = Preloaded(contexts, val.window_ids, device=device)
-    stream = _BatchStream(len(train), cfg.batch_size, cfg.seed)
+    stream = BatchStream(len(train), cfg.batch_size, cfg.seed)
 
     resumed = _load_last(work_dir, expert, opt, fingerprint)
     ema = None

@@ -41,12 +41,11 @@ from torch import Tensor
 
 from truckvla.actions import estimate_v0
 from truckvla.logs.topics import CAMERAS
+from truckvla.timebase import DT, N_HISTORY
 
 N_CAMERAS = len(CAMERAS)
 N_FRAMES = 4  # frames per camera per window
 N_IMAGES = N_CAMERAS * N_FRAMES
-N_HISTORY = 16  # history poses at 10 Hz ending at t0
-HISTORY_DT = 0.1  # seconds between history poses
 # Fixed scales that bring the raw history numbers to O(1): x (m), y (m), yaw (rad), speed (m/s).
 HISTORY_SCALES = (20.0, 2.0, 0.1, 10.0)
 HISTORY_FOURIER = "sin/cos(pi * 2^(k/2) * q), k = 0..F-1"
@@ -181,7 +180,7 @@ def history_features(history: Tensor) -> Tensor:
     d[:, 0] = xy[:, 1] - xy[:, 0]
     d[:, 1:-1] = (xy[:, 2:] - xy[:, :-2]) / 2
     d[:, -1] = xy[:, -1] - xy[:, -2]
-    speed = (d * heading).sum(-1) / HISTORY_DT
+    speed = (d * heading).sum(-1) / DT
     speed[:, -1] = estimate_v0(h)
     return torch.cat([h, speed[..., None]], dim=-1).to(torch.float32)
 
@@ -194,7 +193,7 @@ def history_map_digest(dim: int) -> str:
     (truckvla.actions) changes the backbone id instead of silently reusing stale cached tokens. The
     map runs in float64 and is rounded to float32, so the hash is the same on every machine.
     """
-    t = np.arange(N_HISTORY) * HISTORY_DT - (N_HISTORY - 1) * HISTORY_DT
+    t = np.arange(N_HISTORY) * DT - (N_HISTORY - 1) * DT
     s = 22.0 * t - 0.4 * t**2  # 22 m/s at t0, braking at 0.8 m/s^2
     yaw = 0.004 * s  # curvature 1/250 m
     probe = np.stack([np.sin(yaw) / 0.004, (1 - np.cos(yaw)) / 0.004, yaw], -1)

@@ -19,8 +19,8 @@ import numpy as np
 
 from truckvla.config import WindowConfig
 from truckvla.logs.topics import CAMERAS
+from truckvla.timebase import DT
 
-POSE_DT = 0.1  # the action space's pose step, seconds
 JITTER_TOLERANCE_S = 1e-3  # a frame stamped this much after its instant still counts as "at" it
 
 
@@ -42,10 +42,10 @@ class LogWindows:
 
 def window_times(pose_t: np.ndarray, spec: WindowConfig) -> np.ndarray:
     """t0 values on a 1/rate_hz grid whose history and future fit inside the logged poses."""
-    tol = POSE_DT / 2
-    history_span = (spec.history - 1) * POSE_DT
-    future_span = spec.future * POSE_DT
-    first = np.ceil((pose_t[0] - tol + history_span) / POSE_DT - 1e-6) * POSE_DT
+    tol = DT / 2
+    history_span = (spec.history - 1) * DT
+    future_span = spec.future * DT
+    first = np.ceil((pose_t[0] - tol + history_span) / DT - 1e-6) * DT
     last = pose_t[-1] + tol - future_span
     if last < first:
         return np.zeros(0)
@@ -53,7 +53,7 @@ def window_times(pose_t: np.ndarray, spec: WindowConfig) -> np.ndarray:
 
 
 def interpolate_poses(pose_t: np.ndarray, pose: np.ndarray, query_t: np.ndarray) -> np.ndarray:
-    """(x, y, yaw) at query_t; linear extrapolation past the ends (callers keep it within POSE_DT/2)."""
+    """(x, y, yaw) at query_t; linear extrapolation past the ends (callers keep it within DT/2)."""
     yaw = np.unwrap(pose[:, 2])
     out = np.empty((len(query_t), 3))
     idx = np.clip(np.searchsorted(pose_t, query_t) - 1, 0, len(pose_t) - 2)
@@ -86,13 +86,13 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
     file = str(log.path)
     rows, images, rejections = [], {}, []
     decodable: dict[str, bool] = {}
-    offsets = np.arange(-(spec.history - 1), spec.future + 1) * POSE_DT
+    offsets = np.arange(-(spec.history - 1), spec.future + 1) * DT
     times = window_times(log.pose_t, spec)
     if not len(times):
-        need = (spec.history - 1 + spec.future) * POSE_DT
+        need = (spec.history - 1 + spec.future) * DT
         span = float(log.pose_t[-1] - log.pose_t[0])
         reason = (f"{file}: too short for a window: the poses span {span:.2f} s and one window needs "
-                  f"{need:.1f} s ({spec.history} history + {spec.future} future poses at {POSE_DT} s); "
+                  f"{need:.1f} s ({spec.history} history + {spec.future} future poses at {DT} s); "
                   "record longer drives or shorten ingest.window.history/future")
         return LogWindows([], {}, [Rejection(file, reason)], scenario_id)
     for t0 in times:
@@ -118,7 +118,7 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
 def window_poses(log, t0: float, spec: WindowConfig, future: bool = True) -> np.ndarray:
     """The window's history (and future) poses on the 0.1 s grid in the t0 frame: (16 [+ 64], 3).
     The closed loop (truckvla.closed_loop) cuts its windows from a simulated drive with this too."""
-    offsets = np.arange(-(spec.history - 1), (spec.future if future else 0) + 1) * POSE_DT
+    offsets = np.arange(-(spec.history - 1), (spec.future if future else 0) + 1) * DT
     origin = interpolate_poses(log.pose_t, log.pose, np.array([t0]))[0]
     return to_frame(interpolate_poses(log.pose_t, log.pose, t0 + offsets), origin)
 

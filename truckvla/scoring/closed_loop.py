@@ -27,7 +27,8 @@ import shapely
 from truckvla.config import ScoreConfig
 from truckvla.scoring.planning_score import WindowScene, comfort_steps, score_rollout
 from truckvla.scoring.scene import ScoringScene
-from truckvla.scoring.tracker import DT, Rollout
+from truckvla.scoring.tracker import Rollout
+from truckvla.timebase import DT
 from truckvla.world.road import to_road
 from truckvla.world.vehicles import box_corners, boxes_overlap, footprint_boxes
 

@@ -37,7 +37,8 @@ import shapely
 
 from truckvla.config import ScoreConfig
 from truckvla.scoring.scene import ScoringScene
-from truckvla.scoring.tracker import DT, Rollout, savgol
+from truckvla.scoring.tracker import Rollout, savgol
+from truckvla.timebase import DT
 from truckvla.world.road import to_road
 from truckvla.world.vehicles import G, box_corners, boxes_overlap, footprint_boxes, point_box_distance
 

@@ -25,11 +25,11 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from truckvla.config import TrackerConfig
+from truckvla.timebase import DT
 from truckvla.world.simulate import SUBSTEPS, TAU_ACCEL
 from truckvla.world.types import TruckGeometry
 from truckvla.world.vehicles import TRUCK_LIMITS, step_truck
 
-DT = 0.1
 STATE = ("x", "y", "yaw", "trailer_yaw", "v", "acc", "steer")  # columns of Rollout.states
 _GEOM = TruckGeometry()
 FIT_POSES = 16  # the whole 1.5 s history

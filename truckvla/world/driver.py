@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from truckvla.timebase import DT
 from truckvla.world.road import DS, MPH
 from truckvla.world.scenarios import Scenario
 from truckvla.world.traffic import EgoView, Traffic, acc_accel_scalar
@@ -192,7 +193,7 @@ class Driver:
         self.return_lane = None
         self.signal = None  # lane it signals to move into
         self.drop_back = False  # slowing a little to merge behind a vehicle in the target lane
-        self.n_delay = max(int(round(style.reaction / 0.1)), 1)
+        self.n_delay = max(int(round(style.reaction / DT)), 1)
         self.queue = deque([0.0] * self.n_delay, maxlen=self.n_delay)
         self.lanes_occ = np.zeros(self.n_lanes, dtype=bool)
 

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from truckvla.timebase import DT
 from truckvla.world.driver import Driver, EgoState, draw_style
 from truckvla.world.road import DS
 from truckvla.world.scenarios import Scenario, make_scenario
@@ -18,7 +19,6 @@ from truckvla.world.traffic import Traffic
 from truckvla.world.types import Actor, Drive, ScenarioSpec
 from truckvla.world.vehicles import steady_articulation
 
-DT = 0.1  # log and decision rate
 SUBSTEPS = 5  # 50 Hz integration
 TAU_ACCEL = {"truck": 0.4, "car": 0.25}  # s, brake/throttle response lag (air brakes are slower)
 
