@@ -14,7 +14,11 @@ stages:
     cmd: python -m stages.synth ${item.shard}
     deps:
       - stages/__init__.py
-      - stages/common.py
+      - stages/lib/__init__.py
+      - stages/lib/common.py
+      - stages/lib/paths.py
+      - stages/lib/pool.py
+      - stages/lib/synth.py
       - stages/synth.py
       - truckvla/__init__.py
       - truckvla/config.py
@@ -39,7 +43,10 @@ stages:
     cmd: python -m stages.synth_report
     deps:
       - stages/__init__.py
-      - stages/common.py
+      - stages/lib/__init__.py
+      - stages/lib/common.py
+      - stages/lib/paths.py
+      - stages/lib/synth_report.py
       - stages/synth_report.py
       - truckvla/__init__.py
       - truckvla/config.py
@@ -60,8 +67,13 @@ stages:
     cmd: python -m stages.ingest
     deps:
       - stages/__init__.py
-      - stages/common.py
       - stages/ingest.py
+      - stages/lib/__init__.py
+      - stages/lib/common.py
+      - stages/lib/ingest.py
+      - stages/lib/paths.py
+      - stages/lib/pool.py
+      - stages/lib/topics.py
       - truckvla/__init__.py
       - truckvla/config.py
       - truckvla/logs
@@ -83,7 +95,10 @@ stages:
     cmd: python -m stages.split
     deps:
       - stages/__init__.py
-      - stages/common.py
+      - stages/lib/__init__.py
+      - stages/lib/common.py
+      - stages/lib/paths.py
+      - stages/lib/split.py
       - stages/split.py
       - truckvla/__init__.py
       - truckvla/config.py
@@ -103,9 +118,13 @@ stages:
     cmd: python -m stages.embed ${item.shard}
     deps:
       - stages/__init__.py
-      - stages/common.py
       - stages/embed.py
-      - stages/windows.py
+      - stages/lib/__init__.py
+      - stages/lib/common.py
+      - stages/lib/embed.py
+      - stages/lib/paths.py
+      - stages/lib/pool.py
+      - stages/lib/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -133,12 +152,15 @@ stages:
     deps:
       - stages/__init__.py
       - stages/base.py
-      - stages/catalog.py
-      - stages/common.py
-      - stages/runs.py
-      - stages/scores.py
-      - stages/tracking.py
-      - stages/windows.py
+      - stages/lib/__init__.py
+      - stages/lib/base.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/mlflow_scores.py
+      - stages/lib/paths.py
+      - stages/lib/runs.py
+      - stages/lib/tracking.py
+      - stages/lib/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -174,13 +196,16 @@ stages:
     cmd: python -m stages.sft
     deps:
       - stages/__init__.py
-      - stages/catalog.py
-      - stages/common.py
-      - stages/runs.py
-      - stages/scores.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/mlflow_scores.py
+      - stages/lib/paths.py
+      - stages/lib/runs.py
+      - stages/lib/sft.py
+      - stages/lib/tracking.py
+      - stages/lib/windows.py
       - stages/sft.py
-      - stages/tracking.py
-      - stages/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -220,13 +245,16 @@ stages:
     cmd: python -m stages.fvs
     deps:
       - stages/__init__.py
-      - stages/catalog.py
-      - stages/common.py
       - stages/fvs.py
-      - stages/runs.py
-      - stages/scores.py
-      - stages/tracking.py
-      - stages/windows.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/fvs.py
+      - stages/lib/mlflow_scores.py
+      - stages/lib/paths.py
+      - stages/lib/runs.py
+      - stages/lib/tracking.py
+      - stages/lib/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -275,14 +303,17 @@ stages:
     cmd: python -m stages.sweep ${item.source} ${item.budget} ${item.draw}
     deps:
       - stages/__init__.py
-      - stages/catalog.py
-      - stages/common.py
-      - stages/runs.py
-      - stages/scores.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/mlflow_scores.py
+      - stages/lib/paths.py
+      - stages/lib/runs.py
+      - stages/lib/sweep.py
+      - stages/lib/sweep_member.py
+      - stages/lib/tracking.py
+      - stages/lib/windows.py
       - stages/sweep.py
-      - stages/sweep_member.py
-      - stages/tracking.py
-      - stages/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -326,14 +357,18 @@ stages:
     cmd: python -m stages.eval
     deps:
       - stages/__init__.py
-      - stages/catalog.py
-      - stages/common.py
       - stages/eval.py
-      - stages/models.py
-      - stages/runs.py
-      - stages/scores.py
-      - stages/tracking.py
-      - stages/windows.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/eval.py
+      - stages/lib/methods.py
+      - stages/lib/mlflow_scores.py
+      - stages/lib/paths.py
+      - stages/lib/pool.py
+      - stages/lib/runs.py
+      - stages/lib/tracking.py
+      - stages/lib/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -387,11 +422,14 @@ stages:
     cmd: python -m stages.score
     deps:
       - stages/__init__.py
-      - stages/catalog.py
-      - stages/common.py
-      - stages/log_topics.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/paths.py
+      - stages/lib/score.py
+      - stages/lib/score_figure.py
+      - stages/lib/topics.py
       - stages/score.py
-      - stages/score_figure.py
       - truckvla/__init__.py
       - truckvla/config.py
       - truckvla/logs
@@ -419,15 +457,19 @@ stages:
     cmd: python -m stages.closed_loop
     deps:
       - stages/__init__.py
-      - stages/catalog.py
       - stages/closed_loop.py
-      - stages/common.py
-      - stages/log_topics.py
-      - stages/models.py
-      - stages/runs.py
-      - stages/scores.py
-      - stages/tracking.py
-      - stages/windows.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/closed_loop.py
+      - stages/lib/common.py
+      - stages/lib/methods.py
+      - stages/lib/mlflow_scores.py
+      - stages/lib/paths.py
+      - stages/lib/pool.py
+      - stages/lib/runs.py
+      - stages/lib/topics.py
+      - stages/lib/tracking.py
+      - stages/lib/windows.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones
@@ -488,14 +530,17 @@ stages:
     cmd: python -m stages.report
     deps:
       - stages/__init__.py
-      - stages/catalog.py
-      - stages/common.py
+      - stages/lib/__init__.py
+      - stages/lib/catalog.py
+      - stages/lib/common.py
+      - stages/lib/paths.py
+      - stages/lib/report.py
+      - stages/lib/report_closed_loop.py
+      - stages/lib/report_figures.py
+      - stages/lib/report_score.py
+      - stages/lib/score_figure.py
+      - stages/lib/tracking.py
       - stages/report.py
-      - stages/report_closed_loop.py
-      - stages/report_figures.py
-      - stages/report_score.py
-      - stages/score_figure.py
-      - stages/tracking.py
       - truckvla/__init__.py
       - truckvla/actions.py
       - truckvla/backbones

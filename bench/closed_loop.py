@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from bench.host import host_line
-from stages.catalog import CATALOG
-from stages.synth import corpus_specs, synth_one
+from stages.lib.catalog import CATALOG
+from stages.lib.synth import corpus_specs, synth_one
 from truckvla.backbones import build_backbone
 from truckvla.closed_loop import (
     ClosedLoopWorld,

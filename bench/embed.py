@@ -33,9 +33,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from stages.embed import embed, tune_malloc
-from stages.ingest import IMAGE_SCHEMA, ingest_file
-from stages.windows import WindowSource
+from stages.lib.embed import embed, tune_malloc
+from stages.lib.ingest import IMAGE_SCHEMA, ingest_file
+from stages.lib.windows import WindowSource
 from truckvla.backbones import build_backbone
 from truckvla.backbones.efficientnet_lite import MEAN, STD, load_lite0
 from truckvla.cache import ContextCache, active_cache, active_cache_dirs

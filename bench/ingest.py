@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.ingest import ingest_file
+from stages.lib.ingest import ingest_file
 from truckvla.config import PoseSpec, TopicsConfig, load_params
 from truckvla.logs.mcap_reader import read_log
 from truckvla.world.cameras import CameraRig, render_drive_jpeg

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from host import host_line  # bench/host.py: the script's own directory is on sys.path
 
+from stages.lib import paths
 from truckvla.config import load_params
 from truckvla.logs.files import log_files
 from truckvla.logs.windows import interpolate_poses, make_windows
@@ -35,7 +36,7 @@ BUDGET_S = 0.05  # per rollout (tracking + scoring)
 
 def test_logs(n: int) -> list[Path]:
     """The study's test logs when they exist, else n freshly simulated ones (the test corpus' kind)."""
-    found = log_files("data/raw/synth/test")[:n]
+    found = log_files(paths.SYNTH / "test")[:n]
     if found:
         return found
     root = Path(tempfile.mkdtemp())

@@ -24,6 +24,7 @@ import yaml
 from host import host_line  # bench/host.py: the script's own directory is on sys.path
 
 from pipeline.dvc import repro
+from stages.lib import paths
 from truckvla.config import load_params
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,7 +46,7 @@ def checkout(root: Path, shards: int, scenarios: dict[str, int]) -> None:
         raw["profiles"]["smoke"]["synth"][corpus] = {f: n // len(fams) + (i < n % len(fams))
                                                      for i, f in enumerate(fams)}
     (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
-    (root / "data/retrain").mkdir(parents=True, exist_ok=True)
+    (root / paths.RETRAIN).mkdir(parents=True, exist_ok=True)
     commit = ["-c", "user.email=bench@truckvla", "-c", "user.name=bench", "commit", "-qm", "bench"]
     for args in (["init", "-q"], ["add", "-A"], commit):
         subprocess.run(["git", *args], cwd=root, check=True)
@@ -53,7 +54,7 @@ def checkout(root: Path, shards: int, scenarios: dict[str, int]) -> None:
 
 def step(client, root: Path, stages: list[str]) -> float:
     start = time.perf_counter()
-    futures = [client.submit(repro, str(root), s, "data/logs", pure=False) for s in stages]
+    futures = [client.submit(repro, str(root), s, str(paths.STAGE_LOGS), pure=False) for s in stages]
     for future in futures:
         future.result()
     return time.perf_counter() - start
@@ -78,8 +79,8 @@ def main() -> None:
         walls = {"synth": step(client, root, [f"synth@{k}" for k in members])}
         walls["synth_report + ingest"] = step(client, root, ["synth_report"]) + step(client, root, ["ingest"])
         walls["embed"] = step(client, root, [f"embed@{k}" for k in members])
-        synth = json.loads((root / "data/raw/synth/synth_report.json").read_text())
-        reports = sorted(root.glob("data/cache/shard-*/*/embed_report.json"))
+        synth = json.loads((root / paths.SYNTH / "synth_report.json").read_text())
+        reports = sorted(root.glob(f"{paths.CACHE}/shard-*/*/embed_report.json"))
         embeds = [json.loads(p.read_text()) for p in reports]
         duration = load_params(root / "params.yaml").synth.duration_s
     total = sum(synth["scenarios"].values())

@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from stages.synth import synth_one
+from stages.lib.synth import synth_one
 from truckvla.config import load_params
 from truckvla.world.scenarios import make_scenario, scenario_specs
 from truckvla.world.simulate import simulate_scenario

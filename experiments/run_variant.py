@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from stages.common import params
-from stages.runs import init_from, load_inputs, new_expert, split_windows
-from stages.tracking import Tracker, flatten
+from stages.lib.common import params
+from stages.lib.runs import init_from, load_inputs, new_expert, split_windows
+from stages.lib.tracking import Tracker, flatten
 from truckvla.baselines import ctrv_predict
 from truckvla.metrics import ade, scenario_equal_mean
 from truckvla.training import train_expert, validate

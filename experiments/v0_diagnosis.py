@@ -22,7 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from run_variant import set_v0_weights  # noqa: E402
 
-from stages.runs import MODELS, load_inputs, load_trained_expert, split_windows  # noqa: E402
+from stages.lib.runs import MODELS, load_inputs, load_trained_expert, split_windows  # noqa: E402
 from truckvla import actions  # noqa: E402
 from truckvla.actions import actions_to_trajectory, estimate_v0, trajectory_to_actions  # noqa: E402
 from truckvla.baselines import ctrv_predict  # noqa: E402

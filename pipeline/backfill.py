@@ -1,4 +1,5 @@
-"""`python -m pipeline.backfill [--root DIR]`: log the `selected/*` and `test/*` scores (stages/scores.py)
+"""`python -m pipeline.backfill [--root DIR]`: log the `selected/*` and `test/*` scores
+(stages/lib/mlflow_scores.py)
 of a study onto its MLflow runs, from its files, for a study whose stages ran before those names
 existed (today's base, sft, fvs, sweep and eval stages log them themselves). Safe to repeat: the runs
 are updated, and CTRV's and the blind variant's eval-only runs are found again by their tags.
@@ -9,14 +10,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from pathlib import Path
 
-from stages.catalog import CATALOG
-from stages.common import params
-from stages.report import read_sweep
-from stages.runs import load_inputs
-from stages.scores import log_test_scores, metrics_on_test, model_run_id, selected_metrics
-from stages.tracking import TrackedRun, Tracker
+from stages.lib import paths
+from stages.lib.catalog import CATALOG
+from stages.lib.common import params
+from stages.lib.mlflow_scores import log_test_scores, metrics_on_test, model_run_id, selected_metrics
+from stages.lib.report import read_sweep
+from stages.lib.runs import load_inputs
+from stages.lib.tracking import TrackedRun, Tracker
 
 
 def backfill() -> dict[str, int]:
@@ -31,7 +32,7 @@ def backfill() -> dict[str, int]:
             run.log_metrics(selected_metrics(summary["best_step"], summary["val"]), summary["steps"])
             run.flush()
             selected += 1
-    methods = json.loads(Path("data/eval/metrics.json").read_text())["methods"]
+    methods = json.loads(paths.EVAL_METRICS.read_text())["methods"]
     tested = log_test_scores(tracker, methods, load_inputs().data_tags)
     members = read_sweep()
     for member in members:

@@ -36,6 +36,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
 from pipeline.dvc import StageFailed, repro, stage_graph, stale_stages
+from stages.lib import paths
 from truckvla.config import PROFILES, OrchestrationConfig, Params, load_params
 
 
@@ -158,7 +159,7 @@ def record_study(root: str, params: Params, results: dict, seconds: float) -> st
     """The study's MLflow run (eval and score metrics, dvc.lock, eval and report artifacts) and its
     registered FVS model; returns the registry decision."""
     from pipeline.registry import publish, study_candidate
-    from stages.tracking import Tracker, flatten, git_commit, tracking_uri
+    from stages.lib.tracking import Tracker, flatten, git_commit, tracking_uri
 
     logger = get_run_logger()
     tracker = Tracker(params.profile, uri=tracking_uri(root))
@@ -169,19 +170,19 @@ def record_study(root: str, params: Params, results: dict, seconds: float) -> st
         run.log_metrics({"study_s": seconds,
                          **{f"candidate/{v}/val_ade_6.4s": s for v, s in candidate.val_scores.items()},
                          **{f"candidate/{v}/test_ade_6.4s": s for v, s in candidate.test_scores.items()}}, 0)
-        eval_file = Path(root) / "data/eval/metrics.json"
+        eval_file = Path(root) / paths.EVAL_METRICS
         if eval_file.is_file():
             methods = json.loads(eval_file.read_text())["methods"]
             run.log_metrics({k: v for k, v in flatten(methods).items() if _is_float(v)}, 0)
             run.log_artifacts(eval_file, "eval")
-        score_file = Path(root) / "data/score/metrics.json"
+        score_file = Path(root) / paths.SCORE_METRICS
         if score_file.is_file():  # Truck-PDMS per method: score/<method>.all.<metric>.mean|std
             score = json.loads(score_file.read_text())["methods"]
             run.log_metrics({f"score/{k}": v for k, v in flatten(score).items() if _is_float(v)}, 0)
             run.log_artifacts(score_file, "score")
         run.log_artifacts(Path(root) / "dvc.lock")
-        if (Path(root) / "data/report").is_dir():
-            run.log_artifacts(Path(root) / "data/report", "report")
+        if (Path(root) / paths.REPORT).is_dir():
+            run.log_artifacts(Path(root) / paths.REPORT, "report")
         decision = publish(root, tracker.client, params.orchestration.registry, candidate,
                            tags={"study_run_id": run.run_id, "profile": params.profile})
         run.set_tags({"champion.decision": decision.message(), "registry.version": decision.version,

@@ -23,8 +23,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 import truckvla
-from stages.catalog import model
-from stages.windows import image_store, read_image_store
+from stages.lib import paths
+from stages.lib.catalog import model
+from stages.lib.windows import image_store, read_image_store
 from truckvla.backbones import build_backbone
 from truckvla.cache import read_active
 from truckvla.config import EmbedConfig, load_params
@@ -53,7 +54,7 @@ def write_policy(root: str | Path, name: str, out: str | Path) -> Path:
     if not (own / WEIGHTS_FILE).is_file():
         raise FileNotFoundError(f"{own / WEIGHTS_FILE} not found: run {m.hint}")
     config = json.loads((own / CONFIG_FILE).read_text())
-    active = read_active(root / "data/cache")
+    active = read_active(root / paths.CACHE)
     embed = (EmbedConfig(**active["build"]) if active.get("online")
              else load_params(root / "params.yaml").embed)
     backbone = build_backbone(embed)
@@ -78,7 +79,7 @@ def window_request(root: str | Path, window_ids: list[str], **columns):
     optional columns (noise_seed, noise_index, candidates: a value for every row, or one per row)."""
     import pandas as pd
 
-    windows = Path(root) / "data/windows"
+    windows = Path(root) / paths.WINDOWS_DIR
     table = pq.read_table(windows / "windows.parquet",
                           columns=["window_id", "corpus", "history", "image_ids"])
     rows = {r["window_id"]: r for r in table.to_pylist()}
@@ -96,7 +97,7 @@ def window_request(root: str | Path, window_ids: list[str], **columns):
 
 
 def first_test_window(root: str | Path) -> str:
-    table = pq.read_table(Path(root) / "data/windows/windows.parquet", columns=["window_id", "corpus"])
+    table = pq.read_table(Path(root) / paths.WINDOWS, columns=["window_id", "corpus"])
     return min(w for w, c in zip(*(table.column(n).to_pylist() for n in ("window_id", "corpus")), strict=True)
                if c == "test")
 

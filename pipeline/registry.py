@@ -18,7 +18,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from stages.catalog import of_kind
+from stages.lib import paths
+from stages.lib.catalog import of_kind
 from truckvla.config import RegistryConfig
 
 FVS_VARIANTS = tuple(m.name for m in of_kind("fvs"))
@@ -74,7 +75,7 @@ def study_candidate(root: str | Path) -> Candidate:
     root = Path(root)
     val_scores, run_ids = {}, {}
     for variant in FVS_VARIANTS:
-        path = root / "data/models" / variant / "metrics.json"
+        path = root / paths.MODELS / variant / "metrics.json"
         if not path.is_file():
             continue
         metrics = _read_json(path, "model metrics")
@@ -90,7 +91,7 @@ def study_candidate(root: str | Path) -> Candidate:
     if not run_ids[best]:
         raise ValueError(f"{root / 'data/models' / best / 'metrics.json'} has no mlflow_run_id")
     test_scores = {}
-    eval_file = root / "data/eval/metrics.json"
+    eval_file = root / paths.EVAL_METRICS
     if eval_file.is_file():
         methods = json.loads(eval_file.read_text())["methods"]
         test_scores = {v: float(methods[v]["k1"]["ade@6.4s"]["mean"]) for v in val_scores if v in methods}
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     study flow does this itself)."""
     import argparse
 
-    from stages.tracking import Tracker, git_commit, tracking_uri
+    from stages.lib.tracking import Tracker, git_commit, tracking_uri
     from truckvla.config import load_params
 
     parser = argparse.ArgumentParser(prog="python -m pipeline.registry", description=main.__doc__)

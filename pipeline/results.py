@@ -18,8 +18,9 @@ import sys
 from pathlib import Path
 
 from pipeline.dvc import run_dvc
+from stages.lib import paths
 
-REPORT = Path("data/report")
+REPORT = paths.REPORT
 OUT = Path("docs/results.md")
 STALE_CHECK = ("report",)  # `dvc status --with-deps report`: the report and everything upstream of it
 

@@ -33,6 +33,7 @@ from prefect import flow, get_run_logger, task
 
 from pipeline.dvc import run_dvc
 from pipeline.flows import study, study_params, task_runner
+from stages.lib import paths
 from truckvla.config import Params
 
 DEPLOYMENT = "scheduled-retraining"
@@ -55,7 +56,7 @@ def known_scenarios(root: Path, pending: list[dict]) -> dict[str, str]:
     import pyarrow.parquet as pq
 
     known: dict[str, str] = {}
-    windows = root / "data/windows/windows.parquet"
+    windows = root / paths.WINDOWS
     if windows.is_file():
         table = pq.read_table(windows, columns=["scenario_id", "corpus"])
         known.update(zip(table.column("scenario_id").to_pylist(), table.column("corpus").to_pylist(),
@@ -69,7 +70,7 @@ def known_files(root: Path) -> set[tuple[str, str]]:
     """(corpus, file name) of every ingested log: ingest reads one log per file name and corpus."""
     import pyarrow.parquet as pq
 
-    windows = root / "data/windows/windows.parquet"
+    windows = root / paths.WINDOWS
     if not windows.is_file():
         return set()
     table = pq.read_table(windows, columns=["corpus", "source_file"])
@@ -80,7 +81,7 @@ def known_files(root: Path) -> set[tuple[str, str]]:
 def check_log(path: Path, corpus: str | None, params: Params,
               known: dict[str, str]) -> tuple[str | None, set]:
     """(why the log cannot join `corpus`, or None; its scenario ids)."""
-    from stages.ingest import ingest_file
+    from stages.lib.ingest import ingest_file
 
     if corpus not in CORPUS_VEHICLE:
         return (f"not in a training corpus directory ({', '.join(CORPUS_VEHICLE)}): new logs never join "

@@ -23,9 +23,9 @@ import urllib.request
 from pathlib import Path
 
 from pipeline.processes import spawn, stop
-from stages.catalog import CATALOG
-from stages.scores import EVAL_ONLY_STAGE, model_run_id
-from stages.tracking import DB_FILE, Tracker, experiment_name
+from stages.lib.catalog import CATALOG
+from stages.lib.mlflow_scores import EVAL_ONLY_STAGE, model_run_id
+from stages.lib.tracking import DB_FILE, Tracker, experiment_name
 from truckvla.config import load_params
 
 START_S = 120  # bound on each server's start and on the page's first render

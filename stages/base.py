@@ -8,12 +8,11 @@ comparison. One MLflow run (model `base`).
 
 from __future__ import annotations
 
-from stages.catalog import BASE, SFT_TARGETED
-from stages.common import StageError, params, run
-from stages.runs import load_inputs, new_expert, split_windows, train_model
-from stages.tracking import Tracker
-
-TRUCK_VAL = SFT_TARGETED.corpus  # Base is also validated on the truck windows SFT is selected on
+from stages.lib.base import TRUCK_VAL
+from stages.lib.catalog import BASE
+from stages.lib.common import StageError, params, run
+from stages.lib.runs import load_inputs, new_expert, split_windows, train_model
+from stages.lib.tracking import Tracker
 
 
 def main() -> None:
@@ -48,3 +47,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
+

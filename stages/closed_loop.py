@@ -2,7 +2,7 @@
 reacting to it (truckvla.closed_loop), and each drive is scored (truckvla.scoring.closed_loop).
 
 Methods: the expert driver (the world's own, as a policy: the closed loop's reference) and every model
-of stages/catalog.py, each built from its own checkpoint with its own inference settings, as eval
+of stages/lib/catalog.py, each built from its own checkpoint with its own inference settings, as eval
 builds them. The frozen backbone runs online on the rendered frames (nothing from the embed cache); it
 must be the one the models were trained on. A test log is driven when the world can rebuild its
 scenario from its metadata and its camera rig is the one synth renders with (`synth` image size and
@@ -17,160 +17,26 @@ Writes data/closed_loop/:
 
 from __future__ import annotations
 
-import json
-import multiprocessing
 import shutil
 import time
-from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 from tqdm import tqdm
 
-from stages.catalog import CATALOG, CTRV, EXPERT_DRIVER
-from stages.common import StageError, params, run, workers, write_json
-from stages.log_topics import topic_map
-from stages.models import load_methods
-from truckvla.backbones import build_backbone
-from truckvla.closed_loop import (
-    ClosedLoopWorld,
-    CTRVPlanner,
-    ExpertDriver,
-    LearnedPlanner,
-    OnlineEncoder,
-    Planner,
-    write_mcap,
+from stages.lib.closed_loop import (
+    DRIVES,
+    METHODS,
+    OUT,
+    check_backbone,
+    drivable_logs,
+    drive_task,
+    init_worker,
+    planners,
+    summarize,
 )
-from truckvla.config import Params
-from truckvla.expert import CheckpointError
-from truckvla.logs.errors import LogError
-from truckvla.logs.files import log_files
-from truckvla.logs.scenarios import ScenarioTable
-from truckvla.logs.scene import SceneMissing
-from truckvla.scoring.closed_loop import EVENTS, progress_m, score_drive
-from truckvla.scoring.planning_score import MEASURES, SUBSCORES
-from truckvla.scoring.scene import spec_of
-from truckvla.scoring.summary import method_summary
-from truckvla.scoring.windows import load_log
-from truckvla.world.cameras import CameraRig
-
-OUT = Path("data/closed_loop")
-DRIVES = OUT / "drives"
-METHODS = (EXPERT_DRIVER, *(m.name for m in CATALOG))
-KEYS = (*SUBSCORES, *MEASURES, *EVENTS, "bad_plans")
-PHASES = ("simulate", "render", "window", "encode", "sample", "plan", "score", "write")
-
-
-def rig_of(p: Params, vehicle: str) -> CameraRig:
-    """The rig synth renders the logs with."""
-    s = p.synth
-    return CameraRig.for_vehicle(vehicle, width=s.image_width, height=s.image_height,
-                                 jpeg_quality=s.jpeg_quality)
-
-
-def planners(p: Params) -> dict[str, Planner]:
-    """Every method as a closed-loop policy: models loaded as eval loads them (StageError naming the
-    stage that makes a missing or unfit one), sharing one online backbone."""
-    backbone = build_backbone(p.embed)
-    try:
-        groups, _ = load_methods(backbone.dim)
-    except CheckpointError as e:
-        raise StageError(str(e)) from None
-    out: dict[str, Planner] = {EXPERT_DRIVER: ExpertDriver(), CTRV.name: CTRVPlanner(CTRV.name)}
-    encoder = OnlineEncoder(backbone)
-    for group in groups:
-        for name, methods in group.split().items():
-            out[name] = LearnedPlanner(name, methods, encoder)
-    return {m: out[m] for m in METHODS}
-
-
-def check_backbone(p: Params) -> str:
-    """The backbone params.embed builds is the one every model was trained on."""
-    backbone_id = build_backbone(p.embed).backbone_id
-    for m in CATALOG:
-        config = m.directory / "config.json" if m.directory is not None else None
-        if config is None or not config.is_file() or m.kind != "expert":
-            continue
-        trained_on = json.loads(config.read_text()).get("backbone")
-        if trained_on is not None and trained_on != backbone_id:
-            raise StageError(f"{config}: {m.name} was trained on backbone {trained_on}, params.embed builds "
-                             f"{backbone_id}: re-run the embed stage and {m.hint}")
-    return backbone_id
-
-
-def drivable_logs(p: Params) -> tuple[list[tuple[str, dict]], list[dict]]:
-    """[(log path, its scenario)] of the test logs the world can drive, the first
-    closed_loop.scenarios_per_family of each family by scenario id, and the logs it cannot drive."""
-    table = ScenarioTable.load(p.ingest.scenario_table) if p.ingest.scenario_table else None
-    topics = topic_map(p)
-    found, not_driven = [], []
-    for path in sorted(log_files(p.ingest.sources["test"]), key=lambda f: f.name):
-        try:
-            loaded = load_log(path, topics, table)
-            spec = spec_of(loaded.scene.logged)
-        except (LogError, SceneMissing) as e:
-            reason = e.reason if isinstance(e, SceneMissing) else str(e)
-            not_driven.append({"file": str(path), "reason": reason})
-            continue
-        logged_rig = loaded.log.records.get("camera_rig")
-        rig = rig_of(p, spec.vehicle).to_metadata()
-        if logged_rig != rig:
-            not_driven.append({"file": str(path), "scenario_id": spec.scenario_id,
-                               "reason": "its camera_rig record is not the rig synth renders with "
-                                         "(synth.image_width/height, jpeg_quality): the closed loop would "
-                                         "see other images than the log's"})
-            continue
-        found.append((str(path), spec))
-    per_family = p.closed_loop.scenarios_per_family
-    if per_family:
-        by_family = defaultdict(list)
-        for path, spec in sorted(found, key=lambda f: f[1].scenario_id):
-            by_family[spec.family].append((path, spec))
-        found = [f for family in sorted(by_family) for f in by_family[family][:per_family]]
-    return sorted(found, key=lambda f: f[1].scenario_id), not_driven
-
-
-_WORKER: dict = {}
-
-
-def _init_worker() -> None:
-    torch.set_num_threads(1)
-    p = params()
-    _WORKER.update(p=p, planners=planners(p))
-
-
-def _drive_task(job: tuple[str, object, int]) -> list[dict]:
-    """(test log, its spec, seed) -> a row per method: each drives the scenario once."""
-    path, spec, seed = job
-    p, methods = _WORKER["p"], _WORKER["planners"]
-    loaded = load_log(path, topic_map(p))
-    world = ClosedLoopWorld(spec, p.ingest.window, p.score.tracker, p.closed_loop.steps_per_plan,
-                            rig_of(p, spec.vehicle))
-    start = world.start
-    expert_progress = progress_m(loaded.scene, loaded.log.pose[[start, -1], :2])
-    rows = []
-    for name, planner in methods.items():
-        began = time.perf_counter()
-        drive = world.run(planner, seed)
-        timings = {k: 0.0 for k in PHASES} | drive.timings
-        t = time.perf_counter()
-        poses = np.stack([a.poses for a in drive.actors])[:, start:] if drive.actors else np.zeros((0, 0, 3))
-        scores = score_drive(drive.state[start:], drive.tracking_error[start:], drive.actors, poses,
-                             loaded.scene, p.score, expert_progress)
-        timings["score"] = time.perf_counter() - t
-        t = time.perf_counter()
-        write_mcap(drive, DRIVES / name / f"seed{seed}" / f"{spec.scenario_id}.mcap", world.rig)
-        timings["write"] = time.perf_counter() - t
-        scores.pop("first_violation_x"), scores.pop("first_violation_y")
-        rows.append({"method": name, "seed": seed, "scenario_id": spec.scenario_id, "family": spec.family,
-                     **scores, "bad_plans": drive.bad_plans, "ticks": len(drive.observations),
-                     "expert_progress_m": expert_progress, "wall_s": time.perf_counter() - began,
-                     **{f"{k}_s": v for k, v in timings.items()}})
-    return rows
+from stages.lib.common import StageError, params, run, write_json
+from stages.lib.pool import map_tasks, worker_count
 
 
 def main() -> None:
@@ -190,21 +56,11 @@ def main() -> None:
     jobs = [(path, spec, seed) for seed in seeds for path, spec in logs]
     print(f"closed loop: {len(logs)} scenarios x {len(METHODS)} methods x {len(seeds)} seeds, replanning at "
           f"{cfg.replan_hz:g} Hz")
-    n_workers = min(workers(cfg.workers), len(jobs))
+    n_workers = min(worker_count(cfg.workers), len(jobs))
     rows: list[dict] = []
-    bar = tqdm(total=len(jobs), desc="closed loop", unit="scenario")
-    if n_workers == 1:
-        _init_worker()
-        for found in map(_drive_task, jobs):
-            rows += found
-            bar.update()
-    else:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker) as pool:
-            for found in pool.map(_drive_task, jobs):
-                rows += found
-                bar.update()
-    bar.close()
+    for found in tqdm(map_tasks(drive_task, jobs, n_workers, init_worker, workers_key="closed_loop.workers"),
+                      total=len(jobs), desc="closed loop", unit="scenario"):
+        rows += found
     wall = time.perf_counter() - start
     rows.sort(key=lambda r: (METHODS.index(r["method"]), r["seed"], r["scenario_id"]))
     OUT.mkdir(parents=True, exist_ok=True)
@@ -219,33 +75,6 @@ def main() -> None:
               f"closed-region intrusion {c['closed_intrusion_m2']['mean']:.1f} m2")
 
 
-def summarize(rows, logs, seeds, not_driven, wall, n_workers, p: Params) -> dict:
-    by_method = defaultdict(list)
-    for r in rows:
-        by_method[r["method"]].append(r)
-    ticks = sum(r["ticks"] for r in rows)
-    phases = {k: round(sum(r[f"{k}_s"] for r in rows), 2) for k in PHASES}
-    return {
-        "protocol": {
-            "scenarios": [spec.scenario_id for _, spec in logs],
-            "seeds": seeds,
-            "replan_hz": p.closed_loop.replan_hz,
-            "methods": list(METHODS),
-            "definition": "Truck-PDMS = NC x DAC x (5 TTC + 5 EP + 2 C) / 12 over the whole driven interval, "
-                          "the traffic as it reacted (truckvla/scoring/closed_loop.py)",
-        },
-        "methods": {m: method_summary(by_method[m], KEYS) for m in METHODS if m in by_method},
-        "not_driven": not_driven,
-        "timing": {
-            "wall_s": round(wall, 1),
-            "workers": n_workers,
-            "drives": len(rows),
-            "ticks": ticks,
-            "ticks_per_s": round(ticks / wall, 2) if wall > 0 else None,
-            "cpu_s_by_phase": phases,  # summed over the workers' drives
-        },
-    }
-
-
 if __name__ == "__main__":
     run(main)
+

@@ -1,6 +1,6 @@
 """DVC stage `sft`: Stage I truck SFT of the action expert, backbone frozen (only the expert trains).
 
-trains the SFT models of stages/catalog.py (Targeted, General and General->Targeted Truck-SFT: each
+trains the SFT models of stages/lib/catalog.py (Targeted, General and General->Targeted Truck-SFT: each
 model's training corpus and initialization are written there), in catalog order.
 
 Every run has the same update budget (`sft.train`, which the data-efficiency sweep reuses
@@ -14,16 +14,14 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from stages.catalog import SFT_TARGETED, made_by, model
-from stages.common import params, run
-from stages.runs import init_from, load_inputs, split_windows, train_model
-from stages.tracking import Tracker
+from stages.lib.catalog import made_by, model
+from stages.lib.common import params, run
+from stages.lib.runs import init_from, load_inputs, split_windows, train_model
+from stages.lib.sft import STAGE, TRUCK_VAL
+from stages.lib.tracking import Tracker
 from truckvla.contexts import WithoutImages
 from truckvla.loop import VAL_METRIC
 from truckvla.timebase import N_HISTORY
-
-TRUCK_VAL = SFT_TARGETED.corpus
-STAGE = "sft"
 
 
 def main() -> None:
@@ -61,3 +59,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
+

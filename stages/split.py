@@ -3,15 +3,11 @@ the budget subsets of the data-efficiency sweep -> data/splits/manifest.json."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pyarrow.parquet as pq
 
-from stages.common import StageError, params, run, write_json
+from stages.lib.common import StageError, params, run, write_json
+from stages.lib.split import OUT, WINDOWS
 from truckvla.splits import check_disjoint, make_splits
-
-WINDOWS = Path("data/windows/windows.parquet")
-OUT = Path("data/splits")
 
 
 def main() -> None:
@@ -41,3 +37,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
+

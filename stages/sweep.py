@@ -17,27 +17,9 @@ are independent: `make study` and the Prefect study flow run them side by side, 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from stages.common import StageError, params, run, write_json
-from truckvla.config import Params
-
-OUT = Path("data/sweep")
-
-
-def member_name(source: str, budget: int, draw: int) -> str:
-    return f"{source}-{budget}-{draw}"
-
-
-def skip_reason(p: Params, source: str, budget: int, draw: int) -> str | None:
-    """Why this member is not part of the active profile's sweep, or None if it is."""
-    if source not in p.split.sources:
-        raise StageError(f"sweep source {source!r} is not in split.sources {list(p.split.sources)}")
-    if budget not in p.split.budgets:
-        return f"budget {budget} is not in split.budgets {list(p.split.budgets)} of profile {p.profile}"
-    if not 0 <= draw < p.split.draws:
-        return f"draw {draw} is outside split.draws = {p.split.draws} of profile {p.profile}"
-    return None
+from stages.lib.common import params, run, write_json
+from stages.lib.sweep import OUT, member_name, skip_reason
 
 
 def main() -> None:
@@ -58,10 +40,11 @@ def main() -> None:
         return
     # Imported only for members that train: a skipped member finishes in well under a second. The member
     # module imports no stage module (nor this one): no import circle.
-    from stages.sweep_member import train_member
+    from stages.lib.sweep_member import train_member
 
     train_member(p, args.source, args.budget, args.draw, out_dir)
 
 
 if __name__ == "__main__":
     run(main)
+

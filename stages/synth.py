@@ -18,48 +18,13 @@ import resource
 import shutil
 import sys
 import time
-from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
-from stages.common import params, run, shard_arg, workers, write_json
-from truckvla.config import SynthConfig
+from stages.lib.common import params, run, shard_arg, write_json
+from stages.lib.pool import worker_count
+from stages.lib.synth import CORPORA, OUT, SHARDS, corpus_specs, shard_dirs, synth_one
 from truckvla.sharding import shard_of
-from truckvla.world.cameras import CameraRig, render_drive_jpeg
-from truckvla.world.mcap_writer import write_drive_mcap
-from truckvla.world.scenarios import scenario_specs
-from truckvla.world.simulate import simulate
-from truckvla.world.types import ScenarioSpec
-from truckvla.world.validation import drive_samples
-
-OUT = Path("data/raw/synth")
-SHARDS = OUT / "shards"  # per-shard samples and reports
-CORPORA = {"car": "car", "targeted": "truck", "general": "truck", "test": "truck"}  # corpus -> ego vehicle
-
-
-def corpus_specs(cfg: SynthConfig) -> dict[str, list[ScenarioSpec]]:
-    return {
-        corpus: scenario_specs(corpus, getattr(cfg, corpus), vehicle, cfg.duration_s, cfg.base_seed)
-        for corpus, vehicle in CORPORA.items()
-    }
-
-
-def shard_dirs(shard: int) -> list[Path]:
-    """What member `shard` writes: its directory of each corpus, and of its samples and report."""
-    return [OUT / corpus / f"shard-{shard}" for corpus in CORPORA] + [SHARDS / f"shard-{shard}"]
-
-
-def synth_one(job: tuple[ScenarioSpec, str, SynthConfig]) -> tuple[int, int, dict]:
-    """Simulate, render and write one scenario -> (log bytes, images rendered, its validation samples)."""
-    spec, path, cfg = job
-    drive = simulate(spec)
-    rig = CameraRig.for_vehicle(spec.vehicle, width=cfg.image_width, height=cfg.image_height,
-                                jpeg_quality=cfg.jpeg_quality)
-    images = render_drive_jpeg(drive, rig)
-    write_drive_mcap(drive, images, path, pose_jitter_s=cfg.pose_jitter_s, rig=rig,
-                     rng=np.random.default_rng([spec.seed, 1]))
-    return Path(path).stat().st_size, sum(len(v) for v in images.values()), drive_samples(drive)
 
 
 def main() -> None:
@@ -77,7 +42,7 @@ def main() -> None:
     start, sizes, images, samples = time.perf_counter(), [], 0, []
     cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     if jobs:
-        pool = multiprocessing.get_context("fork").Pool(min(workers(cfg.workers), len(jobs)))
+        pool = multiprocessing.get_context("fork").Pool(min(worker_count(cfg.workers), len(jobs)))
         for size, n_images, found in tqdm(pool.imap_unordered(synth_one, jobs), total=len(jobs),
                                           desc=f"synth shard {shard}", unit="scenario"):
             sizes.append(size)
@@ -112,3 +77,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
+

@@ -10,28 +10,9 @@ The drives are merged sorted by scenario_id, so both files are the same for any 
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-from stages.common import StageError, params, run, write_json
+from stages.lib.common import params, run, write_json
+from stages.lib.synth_report import OUT, read_shard
 from truckvla.world.validation import plot_world_validation, validation_from_samples
-
-OUT = Path("data/raw/synth")
-SHARDS = OUT / "shards"  # written by stages/synth.py
-
-
-def read_shard(shard: int, n_shards: int) -> tuple[dict, list[dict]]:
-    directory = SHARDS / f"shard-{shard}"
-    try:
-        report = json.loads((directory / "report.json").read_text())
-        samples = json.loads((directory / "samples.json").read_text())["drives"]
-    except FileNotFoundError as e:
-        raise StageError(f"{e.filename} not found: run synth shard {shard} (dvc repro synth@{shard})"
-                         ) from None
-    if report["shards"] != n_shards:
-        raise StageError(f"{directory / 'report.json'} was written for {report['shards']} shards, "
-                         f"params.yaml has {n_shards}: run the synth shards (dvc repro synth)")
-    return report, samples
 
 
 def main() -> None:
@@ -61,3 +42,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
+

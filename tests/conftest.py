@@ -59,7 +59,7 @@ def shared_tmp(tmp_path_factory) -> Path:
 def mlflow_store(tmp_path_factory) -> str:
     """A tracking URI (sqlite at an absolute path) shared by every test of the session; tests use their
     own experiment names so they never see each other's runs."""
-    from stages.tracking import Tracker
+    from stages.lib.tracking import Tracker
 
     root = tmp_path_factory.mktemp("mlflow")
     uri = f"sqlite:///{root.resolve()}/mlflow.db"

@@ -11,7 +11,7 @@ from pathlib import Path
 from pipeline.processes import spawn, stop  # noqa: F401  (the servers the tests start)
 
 REPO = Path(__file__).resolve().parents[1]
-SMOKE_EXPERIMENT = "truckvla-smoke"  # stages.tracking.experiment_name("smoke"): the smoke study's runs
+SMOKE_EXPERIMENT = "truckvla-smoke"  # stages.lib.tracking.experiment_name("smoke"): the smoke study's runs
 
 
 def sh(args, cwd, check=True, **kw) -> subprocess.CompletedProcess:

@@ -17,9 +17,9 @@ import yaml
 from foreign_logs import Drive as ForeignDrive
 from foreign_logs import write_foxglove
 
-from stages.catalog import EXPERT_DRIVER
-from stages.closed_loop import METHODS, PHASES, drivable_logs
-from stages.synth import corpus_specs, synth_one
+from stages.lib.catalog import EXPERT_DRIVER
+from stages.lib.closed_loop import METHODS, PHASES, drivable_logs
+from stages.lib.synth import corpus_specs, synth_one
 from truckvla.backbones import build_backbone
 from truckvla.closed_loop import (
     ClosedLoopWorld,

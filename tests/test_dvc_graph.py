@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from stages.catalog import CATALOG, made_by
+from stages.lib.catalog import CATALOG, made_by
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("stages", "truckvla", "pipeline")
@@ -206,7 +206,7 @@ def test_no_import_loop_inside_a_layer():
 def test_the_closure_finds_lazy_imports():
     """The closure follows imports inside functions too (the sweep imports its member module lazily)."""
     names = {p.relative_to(REPO).as_posix() for p in closure("stages.sweep")}
-    assert "stages/sweep_member.py" in names and "truckvla/evaluation.py" in names
+    assert "stages/lib/sweep_member.py" in names and "truckvla/evaluation.py" in names
 
 
 def test_model_directories_in_dvc_yaml_are_the_catalogs():
@@ -214,15 +214,15 @@ def test_model_directories_in_dvc_yaml_are_the_catalogs():
     for stage in {m.stage for m in CATALOG if m.stage}:
         catalog = {m.directory.as_posix() for m in made_by(stage)}
         outs = {o for o in stages[stage]["outs"] if o.startswith("data/models/")}
-        assert outs == catalog, (f"dvc.yaml: stage {stage} writes {sorted(outs)}; stages/catalog.py says "
+        assert outs == catalog, (f"dvc.yaml: stage {stage} writes {sorted(outs)}; stages/lib/catalog.py says "
                                  f"{sorted(catalog)}")
     eval_deps = {d for d in stages["eval"]["deps"] if d.startswith("data/models/")}
     assert eval_deps == {m.directory.as_posix() for m in CATALOG if m.directory}
 
 
 def test_each_model_name_is_defined_once_in_the_code():
-    """A model name is a string literal only in stages/catalog.py (docs and tests may mention it)."""
+    """A model name is a string literal only in stages/lib/catalog.py (docs and tests may mention it)."""
     for m in CATALOG:
         literal = re.compile(rf"[\"']{re.escape(m.name)}[\"']")
         where = [p.relative_to(REPO).as_posix() for p in first_party_files() if literal.search(p.read_text())]
-        assert where == ["stages/catalog.py"], f"model {m.name!r} is written as a string in {where}"
+        assert where == ["stages/lib/catalog.py"], f"model {m.name!r} is written as a string in {where}"

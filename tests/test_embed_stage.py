@@ -15,11 +15,11 @@ import torch
 import yaml
 from safetensors import safe_open
 
-from stages.common import StageError, run
-from stages.embed import embed
 from stages.embed import main as stage_main
-from stages.ingest import IMAGE_SCHEMA, ingest_file
-from stages.windows import WindowSource
+from stages.lib.common import StageError, run
+from stages.lib.embed import embed
+from stages.lib.ingest import IMAGE_SCHEMA, ingest_file
+from stages.lib.windows import WindowSource
 from truckvla.backbones import (
     BACKBONES,
     FrozenBackbone,

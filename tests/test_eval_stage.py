@@ -20,13 +20,15 @@ from pipeline_helpers import SMOKE_EXPERIMENT, study_runs, study_store
 
 import stages.eval
 import stages.fvs
+import stages.lib.eval
+import stages.lib.report
+import stages.lib.runs
 import stages.report
-import stages.runs
 import stages.score
 from pipeline.dvc import log_path
-from stages.catalog import model
-from stages.common import StageError
-from stages.scores import EVAL_ONLY_STAGE, metrics_on_test
+from stages.lib.catalog import model
+from stages.lib.common import StageError
+from stages.lib.mlflow_scores import EVAL_ONLY_STAGE, metrics_on_test
 from truckvla.config import load_params
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
@@ -73,7 +75,7 @@ def study(smoke_workspace):
 def test_metrics_json_holds_every_method_metric_and_k_cand_cell_with_finite_values(study):
     root, _ = study
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
-    assert set(metrics["methods"]) == set(stages.eval.METHODS)
+    assert set(metrics["methods"]) == set(stages.lib.eval.METHODS)
     for method, cells in metrics["methods"].items():
         assert set(cells["k1"]) == set(WINDOW_METRIC_KEYS) and set(cells["k16"]) == set(ORACLE_METRIC_KEYS)
         for key, stat in {**cells["k1"], **cells["k16"]}.items():
@@ -92,7 +94,7 @@ def test_metrics_json_holds_every_method_metric_and_k_cand_cell_with_finite_valu
 def test_per_window_and_per_scenario_tables_cover_every_method_seed_and_window(study):
     root, _ = study
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
-    proto, n_methods = metrics["protocol"], len(stages.eval.METHODS)
+    proto, n_methods = metrics["protocol"], len(stages.lib.eval.METHODS)
     windows = pq.read_table(root / "data/eval/per_window.parquet")
     assert windows.num_rows == n_methods * len(proto["seeds"]) * proto["windows"]
     scenarios = pq.read_table(root / "data/eval/per_scenario.parquet")
@@ -108,12 +110,12 @@ def test_the_score_stage_simulates_every_eval_seed_of_every_method(study):
     score = json.loads((root / "data/score/metrics.json").read_text())
     assert score["protocol"]["seeds"] == proto["seeds"] and not score["unscorable"]
     assert score["protocol"]["windows_scored"] == proto["windows"]
-    assert set(score["methods"]) == {"logged", *stages.eval.METHODS}
-    for method in stages.eval.METHODS:
+    assert set(score["methods"]) == {"logged", *stages.lib.eval.METHODS}
+    for method in stages.lib.eval.METHODS:
         assert score["methods"][method]["all"]["pdms"]["seeds"] == len(proto["seeds"]), method
     rows = pq.read_table(root / "data/score/per_window.parquet").num_rows
     logged = score["sanity"]["logged_windows"]
-    assert rows == proto["windows"] * len(stages.eval.METHODS) * len(proto["seeds"]) + logged
+    assert rows == proto["windows"] * len(stages.lib.eval.METHODS) * len(proto["seeds"]) + logged
     report = (root / "data/report/report.md").read_text()
     assert "## Table III: Truck-PDMS" in report and (root / "data/report/footprints.png").is_file()
 
@@ -234,14 +236,14 @@ def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeyp
     root, _ = study
     p = load_params(root / "params.yaml")
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
-    curves = stages.report.sweep_curves(stages.report.read_sweep(root / "data/sweep"))
+    curves = stages.lib.report.sweep_curves(stages.lib.report.read_sweep(root / "data/sweep"))
     sizes = {"targeted": 10, "general": 10}
     rows = pq.read_table(root / "data/eval/per_scenario.parquet").to_pylist()
-    per_seed = stages.report.seed_values(rows, ("ade@6.4s", "fde@6.4s", "min_ade@6.4s"))
-    draws = stages.report.sweep_draws(stages.report.read_sweep(root / "data/sweep"))
+    per_seed = stages.lib.report.seed_values(rows, ("ade@6.4s", "fde@6.4s", "min_ade@6.4s"))
+    draws = stages.lib.report.sweep_draws(stages.lib.report.read_sweep(root / "data/sweep"))
 
     def claims(m):
-        rows = stages.report.claims(m, curves, sizes, p.report.paper, per_seed, draws)
+        rows = stages.lib.report.claims(m, curves, sizes, p.report.paper, per_seed, draws)
         return {r["claim"]: r for r in rows}
 
     before = claims(metrics)
@@ -276,13 +278,13 @@ def test_the_claims_table_is_computed_from_metrics_json(study, tmp_path, monkeyp
 def test_tables_bold_the_lowest_mean_per_column(study):
     root, _ = study
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
-    md, rows = stages.report.table(metrics, stages.report.TABLE1)
+    md, rows = stages.lib.report.table(metrics, stages.lib.report.TABLE1)
     ade = {m: c["k1"]["ade@6.4s"]["mean"] for m, c in metrics["methods"].items()}
     best = min(ade, key=ade.get)
     line = next(x for x in md.splitlines() if x.startswith(f"| {model(best).label} |"))
     assert line.split(" | ")[3].startswith("**")
     body = [x.split(" | ") for x in md.splitlines()[2:]]
-    for c, (group, key, _) in enumerate(stages.report.TABLE1, start=1):
+    for c, (group, key, _) in enumerate(stages.lib.report.TABLE1, start=1):
         oracle = group == "oracle"
         means = {
             m: v["k16" if oracle else "k1"][key]["mean"]
@@ -337,14 +339,15 @@ def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_diff
                if json.loads((tmp_path / "data/models" / n / "metrics.json").read_text())["best_step"] > 0]
     assert trained, "no FVS model trained with alpha 0.5 was selected past step 0"
     monkeypatch.chdir(tmp_path)
-    inputs = stages.runs.load_inputs()
-    test, _ = stages.eval.test_windows(load_params(tmp_path / "params.yaml"), inputs)
-    sft, _ = stages.runs.load_trained_expert(tmp_path / "data/models/sft-targeted", inputs.cache.dim, "sft")
+    inputs = stages.lib.runs.load_inputs()
+    test, _ = stages.lib.eval.test_windows(load_params(tmp_path / "params.yaml"), inputs)
+    sft, _ = stages.lib.runs.load_trained_expert(tmp_path / "data/models/sft-targeted", inputs.cache.dim,
+                                                 "sft")
     noise = candidate_noise(len(test), 16, 0)  # eval's seed 0; its trajectories file is candidate 0
     written = load_file(str(tmp_path / "data/eval/trajectories.safetensors"))
     for name in trained:
         fvs, _ = load_steering(tmp_path / "data/models" / name)
-        with stages.eval.torch_threads(1):
+        with stages.lib.eval.torch_threads(1):
             half, one = (ExpertMethods(sft, steered={name: fvs}, alphas={name: a}).predict(
                 test, inputs.cache, noise)[name][:, 0] for a in (0.5, 1.0))
         assert torch.allclose(written[name], half, atol=1e-5), name

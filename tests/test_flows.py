@@ -272,7 +272,7 @@ def test_the_flow_leaves_the_dvc_lock_dvc_repro_leaves(smoke_study, tmp_path):
 def test_the_study_registers_its_fvs_model_as_the_first_champion(smoke_study):
     from mlflow.tracking import MlflowClient
 
-    from stages.tracking import tracking_uri
+    from stages.lib.tracking import tracking_uri
 
     root = smoke_study.root
     cfg = load_params(root / "params.yaml").orchestration.registry

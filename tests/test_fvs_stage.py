@@ -17,9 +17,9 @@ import yaml
 from pipeline_helpers import study_runs
 
 import stages.fvs
-import stages.runs
+import stages.lib.runs
 from pipeline.dvc import log_path
-from stages.common import StageError
+from stages.lib.common import StageError
 from truckvla.config import ParamsError, load_params
 from truckvla.contexts import TensorContexts
 from truckvla.expert import load_expert
@@ -54,8 +54,8 @@ def test_the_step_0_validation_is_an_independent_validation_of_the_frozen_sft(fv
     expert, _ = load_expert(root / "data/models/sft-targeted")
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)
-        inputs = stages.runs.load_inputs()
-        val = stages.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
+        inputs = stages.lib.runs.load_inputs()
+        val = stages.lib.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
         independent = validate(expert, val, inputs.cache, p.fvs.train.val_seed, p.fvs.train.val_samples)
     for name, m in metrics.items():
         assert m["n_val_windows"] == len(val), name
@@ -105,8 +105,8 @@ def test_each_model_is_a_safetensors_checkpoint_that_reproduces_its_validation(f
     # the saved fvs-transformer, re-validated with the same seeded noise, gives the recorded ADE
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)
-        inputs = stages.runs.load_inputs()
-        val = stages.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
+        inputs = stages.lib.runs.load_inputs()
+        val = stages.lib.runs.split_windows(inputs, "targeted", "val").spread(p.fvs.train.val_max_windows)
         ctx = TensorContexts(list(val.window_ids), inputs.cache.get(list(val.window_ids)))
     module, meta = load_steering(root / "data/models/fvs-transformer")
     assert meta["inference"] == {"alpha": p.fvs.alpha, "sample_steps": p.expert.sample_steps}

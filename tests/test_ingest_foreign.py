@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 import stages.ingest
-from stages.common import StageError
+from stages.lib.common import StageError
 from truckvla.config import ParamsError, params_from_dict
 from truckvla.logs.mcap_reader import read_log
 from truckvla.logs.scenarios import ScenarioTable
@@ -309,7 +309,7 @@ def test_the_sidecar_gives_the_scenario_and_its_corpus_hint_is_enforced(run_a):
 def test_reading_a_real_log_does_not_import_the_world(run_a):
     run, _, _ = run_a
     code = (
-        "import sys; import stages.ingest as s; from stages.common import params; "
+        "import sys; import stages.ingest as s; from stages.lib.common import params; "
         "import truckvla.logs.mcap_reader, truckvla.logs.windows, truckvla.logs.scenarios; "
         "found, _, _ = s.ingest_file(('logs/targeted/a_tf.mcap', 'targeted', params().ingest)); "
         "assert len(found.rows) == 5, found.rejections; "

@@ -37,9 +37,9 @@ from safetensors import safe_open
 
 from pipeline.policy import window_request, write_policy
 from pipeline.registry import study_candidate
-from stages.catalog import CATALOG, model
-from stages.scores import EVAL_ONLY_STAGE, metrics_on_test
-from stages.tracking import DB_FILE, experiment_name, metric_name
+from stages.lib.catalog import CATALOG, model
+from stages.lib.mlflow_scores import EVAL_ONLY_STAGE, metrics_on_test
+from stages.lib.tracking import DB_FILE, experiment_name, metric_name
 from truckvla.cache import read_active
 from truckvla.config import load_params
 from truckvla.policy import POLICY_FILE, Policy
@@ -56,7 +56,7 @@ def eval_rollouts(root: Path, name: str) -> tuple[list[str], np.ndarray]:
 
 
 def store(root: Path) -> str:
-    """The study's own sqlite store (not $MLFLOW_TRACKING_URI, which stages.tracking would prefer)."""
+    """The study's own sqlite store (not $MLFLOW_TRACKING_URI, which stages.lib.tracking would prefer)."""
     return f"sqlite:///{(root / DB_FILE).resolve()}"
 
 

@@ -10,7 +10,7 @@ import urllib.request
 import pytest
 from pipeline_helpers import free_port, get_json, post_json, spawn, stop, wait_for_http
 
-from stages.tracking import experiment_name, tracking_uri
+from stages.lib.tracking import experiment_name, tracking_uri
 from truckvla.config import load_params
 
 

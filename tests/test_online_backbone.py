@@ -16,7 +16,7 @@ import yaml
 import stages.embed
 import stages.eval
 import stages.fvs
-import stages.runs
+import stages.lib.runs
 import stages.sweep
 from truckvla.backbones import forward_calls
 from truckvla.cache import OnlineContext, read_active
@@ -75,7 +75,7 @@ def both(smoke_workspace, tmp_path_factory, mlflow_store):
         logs["embed_calls"] = forward_calls() - calls
         logs["cache_entries"] = (before, {p.name for p in (online / "data/cache").iterdir()})
         mp.chdir(online)
-        logs["source"] = stages.runs.load_inputs().cache
+        logs["source"] = stages.lib.runs.load_inputs().cache
         run_stage(online, mp, mlflow_store, stages.eval.main)
         run_stage(online, mp, mlflow_store, stages.sweep.main, ("sweep", *MEMBER))
         run_stage(online, mp, mlflow_store, stages.fvs.main)

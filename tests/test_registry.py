@@ -6,7 +6,7 @@ import json
 import pytest
 
 from pipeline.registry import DECIDING_METRIC, Candidate, register, study_candidate
-from stages.tracking import Tracker
+from stages.lib.tracking import Tracker
 from truckvla.config import RegistryConfig
 
 

@@ -14,9 +14,9 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.stats import spearmanr
 
-from stages.catalog import CATALOG, EXPERT_DRIVER
-from stages.common import StageError
-from stages.report_closed_loop import closed_loop_figure, read_closed_loop
+from stages.lib.catalog import CATALOG, EXPERT_DRIVER
+from stages.lib.common import StageError
+from stages.lib.report_closed_loop import closed_loop_figure, read_closed_loop
 from truckvla.logs.mcap_reader import read_log
 
 METHODS = [EXPERT_DRIVER, *(m.name for m in CATALOG)]

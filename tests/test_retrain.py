@@ -20,7 +20,7 @@ from truckvla.logs.files import log_files
 
 def new_log(path: Path, scenario_id: str, family: str, vehicle: str, params) -> Path:
     """A fresh scenario from the embedded world, written as a real MCAP log."""
-    from stages.synth import synth_one
+    from stages.lib.synth import synth_one
     from truckvla.world.types import ScenarioSpec
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -153,7 +153,7 @@ def test_retraining_on_new_logs_reruns_the_study_and_the_champion_moves_only_if_
     from mlflow.tracking import MlflowClient
 
     from pipeline.retrain import retrain
-    from stages.tracking import tracking_uri
+    from stages.lib.tracking import tracking_uri
 
     root = smoke_study.copy(tmp_path / "repo")
     params = load_params(root / "params.yaml")

@@ -23,6 +23,7 @@ from foreign_logs import ROS2_TF_TOPICS, write_ros2_copy
 import stages.embed
 import stages.eval
 import stages.ingest
+import stages.lib.eval
 import stages.split
 from truckvla.cache import REPORT_FILE, active_cache_dirs
 from truckvla.config import load_params
@@ -83,7 +84,7 @@ def test_split_embed_and_eval_run_on_the_ros2_corpus(ros2_study):
     totals = tuple(sum(r[k] for r in shards) for k in ("skipped", "embedded", "cached"))
     assert totals == (0, n, n) and len(shards) == len(load_params(root / "params.yaml").shards)
     metrics = json.loads((root / "data/eval/metrics.json").read_text())
-    assert set(metrics["methods"]) == set(stages.eval.METHODS)
+    assert set(metrics["methods"]) == set(stages.lib.eval.METHODS)
     assert all(
         math.isfinite(s["mean"]) for cells in metrics["methods"].values() for s in cells["k1"].values()
     )

@@ -18,8 +18,8 @@ from foreign_logs import write_foxglove
 from safetensors.torch import load_file, save_file
 
 import stages.score
-from stages.catalog import CTRV
-from stages.common import StageError
+from stages.lib.catalog import CTRV
+from stages.lib.common import StageError
 from truckvla.baselines import ctrv_predict
 from truckvla.config import load_params
 from truckvla.logs.mcap_reader import read_log

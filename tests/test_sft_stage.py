@@ -18,14 +18,10 @@ import yaml
 from pipeline_helpers import study_runs
 
 import stages.base
-import stages.embed
-import stages.ingest
-import stages.runs
+import stages.lib.runs
 import stages.sft
-import stages.split
-import stages.synth
-from stages.catalog import BASE, made_by
-from stages.common import StageError
+from stages.lib.catalog import BASE, made_by
+from stages.lib.common import StageError
 from truckvla.config import load_params
 
 REPO = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from stages.tracking import (
+from stages.lib.tracking import (
     Tracker,
     data_hashes,
     experiment_name,

@@ -331,7 +331,7 @@ class OnlineContext:
     """The ContextCache ``get`` for an online backbone (one too big to cache): runs it per batch.
 
     ``load(window_ids)`` returns the windows' uint8 images [B, 16, H, W, 3] (RGB, camera-major) and
-    history [B, 16, 3] (stages.windows.WindowSource.load does this for the pipeline's data/windows).
+    history [B, 16, 3] (stages.lib.windows.WindowSource.load does this for the pipeline's data/windows).
     Works with any FrozenBackbone, so it is tested with the embedded default.
     """
 

@@ -24,7 +24,7 @@ from truckvla.baselines import ctrv_predict
 from truckvla.contexts import ContextSource, WithoutImages
 from truckvla.datasets import WindowSet
 from truckvla.device import autocast, device_of
-from truckvla.expert import ActionExpert, ContextMemory
+from truckvla.expert import ActionExpert, CheckpointError, ContextMemory
 from truckvla.flow import euler_sample
 from truckvla.metrics import aggregate_windows, mean_std, oracle_metrics, per_scenario_means, window_metrics
 from truckvla.seeds import step_generator
@@ -100,6 +100,31 @@ class ExpertMethods:
         if set(self.alphas) != set(self.steered):
             raise ValueError(f"every steered model needs its own alpha: steered {sorted(self.steered)}, "
                              f"alphas {sorted(self.alphas)}")
+
+    @classmethod
+    def from_checkpoints(
+        cls,
+        expert: ActionExpert,
+        sample_steps: int,
+        steering: Mapping[str, tuple[FlowVelocitySteering | FinalActionResidual, dict]] | None = None,
+        *,
+        plain: str | None = None,
+        blind: bool = False,
+        where: str = "",
+    ) -> ExpertMethods:
+        """The methods of one loaded expert (saved to sample `sample_steps` Euler steps) and the steering
+        modules trained on it, {name: (module, its saved inference settings)}: each FVS with its own
+        alpha. CheckpointError, naming `where` and the module, for one trained on another step count."""
+        residuals, steered, alphas = {}, {}, {}
+        for name, (module, settings) in (steering or {}).items():
+            if settings["sample_steps"] != sample_steps:
+                raise CheckpointError(f"{where}{name} was trained on {settings['sample_steps']} sampler "
+                                      f"steps of an expert that samples {sample_steps}")
+            if module.spec.kind == "fvs":
+                steered[name], alphas[name] = module, settings["alpha"]
+            else:
+                residuals[name] = module
+        return cls(expert, plain=plain, residuals=residuals, steered=steered, alphas=alphas, blind=blind)
 
     def to(self, device: torch.device | str) -> ExpertMethods:
         """Move the expert and its residual and steering modules to `device` (in place); returns self."""

@@ -5,7 +5,7 @@ It runs what the eval stage runs, live: the frozen backbone encodes the images a
 tokens (the eval stage reads the same tokens from the embed cache, stored as fp16), and
 truckvla.evaluation.ExpertMethods rolls the expert out, steered or corrected, from the given noise.
 
-A policy directory (pipeline/policy_model.py packs one into an MLflow Model):
+A policy directory (pipeline/policy.py packs one into an MLflow Model):
 
   policy.json   {"model": catalog name, "kind": "expert" | "fvs" | "far", "blind": bool,
                  "backbone": {"id", "build" (the `embed` config that rebuilds it), "packages"
@@ -66,15 +66,10 @@ class Policy:
             module, _ = load_steering(directory / "steering")
             if module.spec.kind != kind:
                 raise CheckpointError(f"{directory}/steering is a {module.spec.kind} module, not {kind}")
-            steering = {self.name: module}
-        self.methods = ExpertMethods(
-            expert,
-            plain=self.name if kind == "expert" else None,
-            residuals=steering if kind == "far" else {},
-            steered=steering if kind == "fvs" else {},
-            alphas={self.name: settings["alpha"]} if kind == "fvs" else {},
-            blind=bool(self.spec.get("blind")),
-        )
+            steering = {self.name: (module, settings)}
+        self.methods = ExpertMethods.from_checkpoints(
+            expert, settings["sample_steps"], steering, plain=self.name if kind == "expert" else None,
+            blind=bool(self.spec.get("blind")), where=f"{directory}: ")
 
     @property
     def input_size(self) -> tuple[int, int]:

@@ -24,7 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-MODELS_DIR = Path("data/models")
+from stages.lib import paths
+
+MODELS_DIR = paths.MODELS
 
 Role = Literal["baseline", "sft", "steered", "ablation"]
 Kind = Literal["ctrv", "expert", "fvs", "far"]
@@ -93,7 +95,8 @@ def model(name: str) -> Model:
     try:
         return BY_NAME[name]
     except KeyError:
-        raise KeyError(f"{name!r} is not a model of stages/catalog.py (known: {sorted(BY_NAME)})") from None
+        raise KeyError(f"{name!r} is not a model of stages/lib/catalog.py (known: {sorted(BY_NAME)})"
+                       ) from None
 
 
 def made_by(stage: str) -> tuple[Model, ...]:

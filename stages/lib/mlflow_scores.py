@@ -6,7 +6,7 @@ numbers (the table of names is docs/models.md, "MLflow metrics"):
   test/<k>/<metric>/<stat>               data/eval/metrics.json methods[<name>][<k>][<metric>][<stat>]
                                           (k1, k16; stat mean or std over seeds); sweep members: k1
 
-Metric names go through stages.tracking.metric_name ("ade@6.4s" -> "ade_6.4s"), so the UI and run
+Metric names go through stages.lib.tracking.metric_name ("ade@6.4s" -> "ade_6.4s"), so the UI and run
 search accept them. The eval stage logs every model's test scores on the run that trained it (its
 metrics.json "mlflow_run_id"); models eval computes without a training run of their own (CTRV, the
 blind variant of sft-targeted's weights) get one run per data version, found again by its tags, so
@@ -20,8 +20,8 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-from stages.catalog import CATALOG, Model, model
-from stages.tracking import TrackedRun, Tracker, metric_name
+from stages.lib.catalog import CATALOG, Model, model
+from stages.lib.tracking import TrackedRun, Tracker, metric_name
 
 EVAL_ONLY_STAGE = "eval-only"  # the `stage` tag of the runs of models without a training run
 

@@ -3,9 +3,9 @@ checkpoint with the inference settings saved in its config.json, never today's p
 
 from __future__ import annotations
 
-from stages.catalog import STEERED_BASE, of_kind
-from stages.common import StageError
-from stages.runs import load_trained_expert
+from stages.lib.catalog import STEERED_BASE, of_kind
+from stages.lib.common import StageError
+from stages.lib.runs import load_trained_expert
 from truckvla.evaluation import ExpertMethods
 from truckvla.expert import CheckpointError
 from truckvla.steering import load_steering
@@ -24,26 +24,20 @@ def load_methods(context_dim: int) -> tuple[list[ExpertMethods], dict[str, dict]
     steering = {}
     for m in STEERING:
         try:
-            steering[m.name], config = load_steering(m.directory, stage_hint=m.hint)
+            module, config = load_steering(m.directory, stage_hint=m.hint)
         except CheckpointError as e:
             raise StageError(str(e)) from None
         if "inference" not in config:
             raise StageError(f"{m.directory}/config.json has no 'inference' settings (written before they "
                              f"were saved with each model): re-run {m.hint}")
         settings[m.name] = config["inference"]
-        base = settings[m.init]["sample_steps"]
-        if settings[m.name]["sample_steps"] != base:
-            raise StageError(f"{m.directory} was trained on {settings[m.name]['sample_steps']} sampler "
-                             f"steps of {m.init}, whose checkpoint samples {base}: re-run {m.hint}")
+        steering[m.name] = (module, settings[m.name])
     groups = [ExpertMethods(experts[m.name], plain=m.name, blind=m.blind)
               for m in EXPERTS if m != STEERED_BASE]
-    groups.append(
-        ExpertMethods(
-            experts[STEERED_BASE.name],
-            plain=STEERED_BASE.name,
-            residuals={m.name: steering[m.name] for m in STEERING if m.kind == "far"},
-            steered={m.name: steering[m.name] for m in STEERING if m.kind == "fvs"},
-            alphas={m.name: settings[m.name]["alpha"] for m in STEERING if m.kind == "fvs"},
-        )
-    )
+    try:
+        groups.append(ExpertMethods.from_checkpoints(
+            experts[STEERED_BASE.name], settings[STEERED_BASE.name]["sample_steps"], steering,
+            plain=STEERED_BASE.name, where=f"{STEERED_BASE.directory.parent}/"))
+    except CheckpointError as e:
+        raise StageError(f"{e}: re-run {STEERING[0].hint}") from None
     return groups, settings

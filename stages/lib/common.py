@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -18,10 +17,6 @@ class StageError(RuntimeError):
 
 def params() -> Params:
     return load_params(PARAMS_FILE)
-
-
-def workers(requested: int) -> int:
-    return requested if requested > 0 else (os.cpu_count() or 1)
 
 
 def shard_arg(argv: list[str], n_shards: int) -> int:

@@ -11,11 +11,11 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from stages.catalog import BASE
-from stages.common import StageError, write_json
-from stages.runs import METRICS_FILE, init_from, load_inputs, split_windows, train_model
-from stages.scores import metrics_on_test
-from stages.tracking import TrackedRun, Tracker
+from stages.lib.catalog import BASE
+from stages.lib.common import StageError, write_json
+from stages.lib.mlflow_scores import metrics_on_test
+from stages.lib.runs import METRICS_FILE, init_from, load_inputs, split_windows, train_model
+from stages.lib.tracking import TrackedRun, Tracker
 from truckvla.config import Params
 from truckvla.device import torch_device, torch_threads
 from truckvla.evaluation import ExpertMethods, balanced_windows, k1_scores

@@ -4,12 +4,12 @@ with Truck-PDMS, and the paper's claims on Truck-PDMS."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-from stages.catalog import model
-from stages.common import StageError
+from stages.lib import paths
+from stages.lib.catalog import model
+from stages.lib.common import StageError
 
-SCORE = Path("data/score")
+SCORE = paths.SCORE
 LOGGED = "logged"  # the score stage's name for the logged future (truckvla.scoring.windows)
 # (metrics key, column label, higher is better)
 TABLE3 = [

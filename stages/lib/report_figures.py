@@ -15,7 +15,8 @@ import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
-from stages.catalog import BASE, SFT_TARGETED, made_by, of_kind, trajectory_style  # noqa: E402
+from stages.lib import paths
+from stages.lib.catalog import BASE, SFT_TARGETED, made_by, of_kind, trajectory_style  # noqa: E402
 
 # A sweep source is drawn in the colour of the full-corpus SFT model trained from Base on it.
 SOURCE_MODEL = {m.corpus: m for m in made_by("sft") if m.init == BASE.name and not m.blind}
@@ -115,8 +116,8 @@ def write_figures(
     curves: dict,
     corpus_sizes: dict[str, int],
     n_windows: int,
-    eval_dir: Path = Path("data/eval"),
-    windows_dir: Path = Path("data/windows"),
+    eval_dir: Path = paths.EVAL,
+    windows_dir: Path = paths.WINDOWS_DIR,
 ) -> None:
     """data_sweep.png and qualitative.png from the eval and sweep results."""
     methods = metrics["methods"]

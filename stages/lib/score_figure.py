@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon as Patch  # noqa: E402
 
-from stages.catalog import trajectory_style  # noqa: E402
+from stages.lib.catalog import trajectory_style  # noqa: E402
 from truckvla.scoring.scene import ScoringScene  # noqa: E402
 from truckvla.scoring.windows import LOGGED  # noqa: E402
 from truckvla.world.vehicles import box_corners, footprint_boxes  # noqa: E402

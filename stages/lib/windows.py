@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from stages.common import StageError
+from stages.lib import paths
+from stages.lib.common import StageError
 from truckvla.backbones import decode_image
 
-WINDOWS = Path("data/windows")
+WINDOWS = paths.WINDOWS_DIR
 COLUMNS = ["window_id", "scenario_id", "corpus", "history", "image_ids"]
 
 

@@ -15,15 +15,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from stages.catalog import CATALOG, EXPERT_DRIVER, trajectory_style  # noqa: E402
-from stages.common import StageError  # noqa: E402
-from stages.score_figure import draw_boxes, draw_scene, frame  # noqa: E402
+from stages.lib import paths
+from stages.lib.catalog import CATALOG, EXPERT_DRIVER, trajectory_style  # noqa: E402
+from stages.lib.common import StageError  # noqa: E402
+from stages.lib.score_figure import draw_boxes, draw_scene, frame  # noqa: E402
 from truckvla.logs.windows import interpolate_poses  # noqa: E402
 from truckvla.scoring.summary import BOOTSTRAP, rank_correlation  # noqa: E402
 from truckvla.scoring.windows import load_log  # noqa: E402
 from truckvla.world.vehicles import footprint_boxes  # noqa: E402
 
-CLOSED_LOOP = Path("data/closed_loop")
+CLOSED_LOOP = paths.CLOSED_LOOP
 ADE = "ade@6.4s"
 # (metrics key, column label, format, higher is better; None: not ranked)
 TABLE4 = [

@@ -173,6 +173,8 @@ class TrackedRun:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if exc is not None:  # the run says why it failed
+            self.set_tags({"error": str(exc)[:5000] or exc_type.__name__})
         self.end("FAILED" if exc_type else "FINISHED")
 
 

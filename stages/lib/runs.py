@@ -17,16 +17,18 @@ import json
 import resource
 import shutil
 import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
-from stages.catalog import MODELS_DIR
-from stages.common import StageError, write_json
-from stages.scores import selected_metrics
-from stages.tracking import Tracker, data_hashes, git_commit
-from stages.windows import WindowSource
+from stages.lib import paths
+from stages.lib.catalog import MODELS_DIR
+from stages.lib.common import StageError, write_json
+from stages.lib.mlflow_scores import selected_metrics
+from stages.lib.tracking import Tracker, data_hashes, git_commit
+from stages.lib.windows import WindowSource
 from truckvla.cache import ACTIVE_FILE, ContextCache, OnlineContext, read_active, shard_root
 from truckvla.config import EmbedConfig, ExpertConfig, Params, TrainConfig
 from truckvla.contexts import ContextSource
@@ -36,9 +38,9 @@ from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fi
 from truckvla.loop import VAL_METRIC, NonFiniteLossError
 from truckvla.training import train_expert, validate
 
-WINDOWS = Path("data/windows/windows.parquet")
-MANIFEST = Path("data/splits/manifest.json")
-CACHE_ROOT = Path("data/cache")
+WINDOWS = paths.WINDOWS
+MANIFEST = paths.MANIFEST
+CACHE_ROOT = paths.CACHE
 MODELS = MODELS_DIR
 WORK = MODELS / ".work"
 METRICS_FILE = "metrics.json"
@@ -213,85 +215,74 @@ def train_model(
         "amp": params.compute.amp,
     }
     tags = {"stage": stage, "model": name, **git_commit(), **inputs.data_tags}
-    run = (
-        tracker.start_run(name, params=run_params, tags=tags, parent_run_id=parent_run_id)
-        if tracker
-        else None
-    )
-    val = val.spread(train_cfg.val_max_windows)
-    start = time.perf_counter()
-    try:
-        result = train_expert(
-            expert,
-            train,
-            val,
-            inputs.cache,
-            train_cfg,
-            out_dir,
-            work_dir=work_dir,
-            init=init,
-            fingerprint_extra=inputs.data_tags,
-            meta={"model": name, "backbone": inputs.backbone_id,
-                  "inference": inference_settings(expert)},
-            log=run,
-            progress=progress,
-            desc=name,
-            device=device,
-            amp=params.compute.amp,
-        )
-        extra = {}
-        for key, windows in (extra_val or {}).items():
-            extra[key] = validate(
+    tracked = tracker and tracker.start_run(name, params=run_params, tags=tags, parent_run_id=parent_run_id)
+    with tracked or nullcontext() as run:
+        val = val.spread(train_cfg.val_max_windows)
+        start = time.perf_counter()
+        try:
+            result = train_expert(
                 expert,
-                windows.spread(train_cfg.val_max_windows),
+                train,
+                val,
                 inputs.cache,
-                train_cfg.val_seed,
-                train_cfg.val_samples,
+                train_cfg,
+                out_dir,
+                work_dir=work_dir,
+                init=init,
+                fingerprint_extra=inputs.data_tags,
+                meta={"model": name, "backbone": inputs.backbone_id,
+                      "inference": inference_settings(expert)},
+                log=run,
+                progress=progress,
+                desc=name,
+                device=device,
+                amp=params.compute.amp,
             )
-            if run:
-                run.log_metrics({f"{key}/{k}": v for k, v in extra[key].items()}, result.best_step)
-    except NonFiniteLossError as e:
+            extra = {}
+            for key, windows in (extra_val or {}).items():
+                extra[key] = validate(
+                    expert,
+                    windows.spread(train_cfg.val_max_windows),
+                    inputs.cache,
+                    train_cfg.val_seed,
+                    train_cfg.val_samples,
+                )
+                if run:
+                    run.log_metrics({f"{key}/{k}": v for k, v in extra[key].items()}, result.best_step)
+        except NonFiniteLossError as e:
+            raise StageError(f"{name}: {e}") from None
+        wall = time.perf_counter() - start
+        summary = {
+            "model": name,
+            "init": init,
+            "steps": train_cfg.steps,
+            "batch_size": train_cfg.batch_size,
+            "n_params": expert.n_params(),
+            "n_train_windows": len(train),
+            "n_val_windows": len(val),
+            "best_step": result.best_step,
+            "val": result.best_val,
+            "init_val": result.history[0],
+            "final_val": result.final_val,
+            **{key: value for key, value in extra.items()},
+            "history": result.history,
+            "losses": result.losses,
+            "wall_s": round(wall, 2),
+            "train_s": round(result.train_s, 2),
+            "steps_per_s": round(result.steps_per_s(train_cfg.steps - (result.resumed_from or 0)), 2),
+            "resumed_from": result.resumed_from,
+            "peak_rss_mb": round(peak_rss_mb(), 1),
+            "device": run_params["device"],
+            "mlflow_run_id": run.run_id if run else None,
+        }
+        write_json(out_dir / METRICS_FILE, summary)
         if run:
-            run.set_tags({"error": str(e)[:5000]})
-            run.end("FAILED")
-        raise StageError(f"{name}: {e}") from None
-    except BaseException:
-        if run:
-            run.end("FAILED")
-        raise
-    wall = time.perf_counter() - start
-    summary = {
-        "model": name,
-        "init": init,
-        "steps": train_cfg.steps,
-        "batch_size": train_cfg.batch_size,
-        "n_params": expert.n_params(),
-        "n_train_windows": len(train),
-        "n_val_windows": len(val),
-        "best_step": result.best_step,
-        "val": result.best_val,
-        "init_val": result.history[0],
-        "final_val": result.final_val,
-        **{key: value for key, value in extra.items()},
-        "history": result.history,
-        "losses": result.losses,
-        "wall_s": round(wall, 2),
-        "train_s": round(result.train_s, 2),
-        "steps_per_s": round(result.steps_per_s(train_cfg.steps - (result.resumed_from or 0)), 2),
-        "resumed_from": result.resumed_from,
-        "peak_rss_mb": round(peak_rss_mb(), 1),
-        "device": run_params["device"],
-        "mlflow_run_id": run.run_id if run else None,
-    }
-    write_json(out_dir / METRICS_FILE, summary)
-    if run:
-        run.log_metrics(
-            {"wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"],
-             **selected_metrics(result.best_step, result.best_val)},
-            train_cfg.steps,
-        )
-        run.log_artifacts(out_dir, "model")
-        run.end("FINISHED")
+            run.log_metrics(
+                {"wall_s": wall, "peak_rss_mb": summary["peak_rss_mb"],
+                 **selected_metrics(result.best_step, result.best_val)},
+                train_cfg.steps,
+            )
+            run.log_artifacts(out_dir, "model")
     shutil.rmtree(work_dir, ignore_errors=True)
     print(
         f"{name}: val {VAL_METRIC} {result.history[0][VAL_METRIC]:.3f} m at init -> "

@@ -1,0 +1,100 @@
+"""The `ingest` stage's work (its entry module, stages/ingest.py, holds only main).
+
+DVC stage `ingest`: MCAP logs -> prediction windows.
+
+Reads every `*.mcap` under each corpus directory of `ingest.sources` (at any depth: the synth shards
+write <corpus>/shard-<k>/) through the configured topic map and writes
+  data/windows/windows.parquet          one row per window (truckvla.logs.windows.window_row)
+  data/windows/images/<corpus>.parquet  image_id -> JPEG bytes of every referenced frame
+  data/windows/ingest_report.json       files read, windows made, every rejection with its reason
+A bad file or window is rejected with a reason and the rest goes on; the stage fails only when
+nothing usable remains, or on the first rejection when `ingest.strict` is set. Files are read sorted
+by file name (then path) per corpus, and a window records its log's file name (`source_file`), not its
+directory, so the table does not depend on the shard count. A scenario_id or file name seen before in
+the corpus keeps its first file and rejects the later ones.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pyarrow as pa
+
+from stages.lib import paths
+from stages.lib.common import StageError
+from stages.lib.topics import topic_map
+from truckvla.config import IngestConfig
+from truckvla.logs.mcap_reader import LogError, read_log
+from truckvla.logs.scenarios import ScenarioTable
+from truckvla.logs.windows import LogWindows, Rejection, make_windows
+
+OUT = paths.WINDOWS_DIR
+
+
+IMAGE_SCHEMA = pa.schema([("image_id", pa.string()), ("jpeg", pa.binary())])
+
+
+RETRAIN_CORPORA = ("car", "targeted", "general")  # corpora new logs may join (the test corpus is held out)
+
+
+def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[str], int]:
+    """One log -> its windows, the reader's warnings (e.g. a damaged chunk), and its size in bytes."""
+    path, corpus, cfg = job
+    size = Path(path).stat().st_size if Path(path).is_file() else 0
+    scenarios = scenario_table(cfg)
+    try:
+        log = read_log(path, topic_map(cfg, scene=False), read_scene=False, scenarios=scenarios)
+    except LogError as e:
+        return LogWindows([], {}, [Rejection(path, str(e))]), [], size
+    warnings = [f"{path}: {w}" for w in log.warnings]
+    hint = log.metadata.get("corpus")
+    if hint and hint != corpus:
+        reason = (f"{path}: metadata:corpus: {scenarios.path} puts it in corpus {hint!r}, but it is read as "
+                  f"corpus {corpus!r}: move the file to ingest.sources.{hint} or fix its row")
+        return LogWindows([], {}, [Rejection(path, reason)]), warnings, size
+    found = make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras))
+    for row in found.rows:  # the name only: where the file sits (which shard) is not part of the data
+        row["source_file"] = Path(path).name
+    return found, warnings, size
+
+
+def scenario_table(cfg: IngestConfig) -> ScenarioTable | None:
+    """The sidecar table of `ingest.scenario_table` (read once per process), or None."""
+    if cfg.scenario_table is None:
+        return None
+    path = Path(cfg.scenario_table)
+    if not any(path.resolve().is_relative_to(Path(d).resolve()) for d in cfg.sources.values()):
+        raise StageError(f"ingest.scenario_table: {path} is outside every ingest.sources directory, so dvc "
+                         "would not rerun ingest when it changes; move it into one of them")
+    try:
+        return _load_table(str(path))
+    except ValueError as e:
+        raise StageError(f"ingest.scenario_table: {e}") from None
+
+
+@functools.cache
+def _load_table(path: str) -> ScenarioTable:
+    return ScenarioTable.load(path)
+
+
+def duplicate(found: LogWindows, path: str, corpus: str, first_file: dict[str, str],
+              first_name: dict[tuple[str, str], str]) -> LogWindows:
+    """`found`, or its rejection when another file already holds its scenario_id, or its file name in
+    the same corpus (score finds a window's log by that name)."""
+    name = (corpus, Path(path).name)
+    if name in first_name:
+        reason = (f"{path}: file name {name[1]!r} is already taken in corpus {corpus} by {first_name[name]} "
+                  "(the first file in sorted order wins); give each log its own file name")
+        return LogWindows([], {}, [Rejection(path, reason)])
+    first_name[name] = path
+    if found.scenario_id is None:
+        return found
+    if found.scenario_id not in first_file:
+        first_file[found.scenario_id] = path
+        return found
+    reason = (f"{path}: metadata:scenario_id: scenario_id {found.scenario_id!r} is already taken by "
+              f"{first_file[found.scenario_id]} (the first file in sorted order wins); give each drive its "
+              "own scenario_id")
+    return LogWindows([], {}, [Rejection(path, reason)])
+
