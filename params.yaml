@@ -45,7 +45,7 @@ ingest:
       front_wide: /camera/front_wide/compressed
       cross_right: /camera/cross_right/compressed
       front_tele: /camera/front_tele/compressed
-    pose:                # the ego pose (README "Your own MCAP logs" has ROS 2 examples)
+    pose:                # the ego pose (docs/own_logs.md has ROS 2 examples)
       topic: /ego/pose
       kind: pose         # pose | odometry | transform (TF: chained from world_frame to vehicle_frame)
       world_frame: world
@@ -80,7 +80,7 @@ split:
     - targeted
     - general
 
-embed:                   # the frozen backbone and its context cache (see README "Backbones")
+embed:                   # the frozen backbone and its context cache (docs/backbones.md)
   backbone: efficientnet_lite0   # EfficientNet-Lite0, ImageNet weights from a pip package
   grid: 2                # 2x2 image tokens per image: 16 images x 4 + 16 history = 80 tokens
   dim: 128               # token width after the fixed, seeded orthogonal reduction (fp16: 20 KB/window)
@@ -90,10 +90,10 @@ embed:                   # the frozen backbone and its context cache (see README
   batch_windows: 16      # windows per worker task
   shard_windows: 1024    # windows per safetensors shard
   workers: 0             # processes of one torch thread each; 0 = one per CPU core
-  online: false          # true: no cache; training/eval run the backbone per batch (README "Backbones")
+  online: false          # true: no cache; training/eval run the backbone per batch (docs/backbones.md)
   runtime: openvino      # on CPU: openvino (the same features as torch, ~1.8x faster; bench/embed.py) | torch
 
-expert:                  # the flow-matching action expert (sized by bench/train.py; see README)
+expert:                  # the flow-matching action expert (sized by bench/train.py; docs/models.md)
   d_model: 128
   n_layers: 2
   n_heads: 4
@@ -208,7 +208,7 @@ eval:                    # the paper's test protocol on the test corpus (DESIGN.
   candidates: 16         # K_cand of the oracle best-of metrics; K_cand = 1 is candidate 0 of the same noise
   workers: 0             # processes of one torch thread each (results do not depend on it); 0 = one per core
 
-score:                   # Truck-PDMS of every evaluated rollout in its test scene (truckvla.scoring; README)
+score:                   # Truck-PDMS of every evaluated rollout in its test scene (truckvla.scoring; docs/truck_pdms.md)
   ttc_bound_s: 1.5       # nuPlan/NAVSIM use 0.95 s for cars; a loaded truck brakes at 4.5 m/s^2, not 7 (world.vehicles), so 1.5x
   ttc_step_s: 0.1        # projection instants at the log rate
   stopped_speed: 0.05    # m/s, nuPlan's stopped-speed threshold of its at-fault collision rules
