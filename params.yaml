@@ -197,7 +197,7 @@ fvs:                     # Stage II on the frozen sft-targeted expert: FVS and t
     val_seed: 12345
     threads: 1           # small per-step ops: 1 thread is fast and robust on a busy CPU; 0 = one per core
 
-eval:                    # the paper's test protocol on the test corpus (DESIGN.md section 8)
+eval:                    # the paper's test protocol on the test corpus (docs/protocol.md#test-set)
   windows_per_scenario: 4   # every test scenario contributes exactly this many windows (1 Hz, spread over its drive)
   seeds:                 # inference-noise seeds: mean +- sample std over them; a seed's noise is shared by all methods
     - 0

@@ -1,4 +1,4 @@
-"""Checks of the CTRV baseline (DESIGN.md section 8) against hand-derived closed forms."""
+"""Checks of the CTRV baseline (docs/protocol.md#ctrv-baseline) against hand-derived closed forms."""
 
 from __future__ import annotations
 

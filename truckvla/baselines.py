@@ -1,4 +1,4 @@
-"""Motion-only reference predictors. CTRV exactly as DESIGN.md section 8 specifies.
+"""Motion-only reference predictors. CTRV exactly as docs/protocol.md#ctrv-baseline states.
 
 Constant turn rate and velocity (CTRV)
 --------------------------------------

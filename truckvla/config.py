@@ -384,7 +384,7 @@ class FVSConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Stage `eval` (and the sweep members' test score): the paper's test protocol, DESIGN.md section 8."""
+    """Stage `eval` (and the sweep members' test score): the test protocol of docs/protocol.md#test-set."""
 
     windows_per_scenario: int  # every test scenario contributes exactly this many windows
     seeds: tuple[int, ...]  # inference-noise seeds; a seed's noise is shared by every method

@@ -1,4 +1,4 @@
-"""The paper's test protocol (DESIGN.md section 8) over models already loaded.
+"""The paper's test protocol (docs/protocol.md#test-set) over models already loaded.
 
 * Balanced test set: every scenario contributes exactly ``per_scenario`` windows, spread evenly over
   its drive; a scenario with fewer is left out and reported (id, count), never silently unbalancing.

@@ -1,7 +1,7 @@
 """Conditional flow matching: the training loss and the Euler sampler (with the steering hook).
 
-Conventions (DESIGN.md section 6, the paper's Eq. for L_SFT)
--------------------------------------------------------------
+Conventions (docs/protocol.md#flow-matching, the paper's L_SFT)
+----------------------------------------------------------------
 * interpolant ``x_tau = tau x* + (1 - tau) x_0`` with ``x_0 = expert.source(eps) = prior + s eps``,
   ``eps ~ N(0, I)`` (truckvla.expert "FLOW SPACE"; prior 0 and s 1 give the plain flow); target
   velocity ``x* - x_0``; the loss is the mean squared error over the ``[N, 64, 2]`` actions, divided

@@ -1,4 +1,4 @@
-"""Trajectory metrics of the paper's evaluation protocol (DESIGN.md section 8).
+"""Trajectory metrics of the paper's evaluation protocol (docs/protocol.md#metrics).
 
 Frames and units
 ----------------
@@ -161,8 +161,9 @@ def lateral_longitudinal_ade(
     (gt yaw): longitudinal = component along the heading, lateral = component across it (left
     normal). pred [..., T, >=2], gt [..., T, 3] (x, y, yaw) -> ``(lat, lon)``, each [...].
 
-    Note: the paper text says "along the corresponding coordinate axes"; DESIGN.md section 8 (followed
-    here) specifies the logged heading at each step. They coincide while the logged yaw is ~0.
+    Note: the paper's text says "along the corresponding coordinate axes"; the logged heading at each step
+    is what the protocol uses (docs/protocol.md#where-the-code-departs-from-the-paper). They coincide
+    while the logged yaw is ~0.
     """
     _check_pair(pred, gt)
     if gt.shape[-1] < 3:
