@@ -444,6 +444,38 @@ class ComfortConfig:
 
 
 @dataclass(frozen=True)
+class MapSpec:
+    """A Lanelet2 map for scoring (params `score.map` for every test log; a scenario table's `map` and
+    `map_origin` columns per log): the .osm and the geodetic origin of the frame the log's poses are in,
+    by the projector that maps lat/lon to that frame (truckvla.scoring.road_map)."""
+
+    path: str
+    origin: tuple[float, ...]  # lat, lon (degrees) of the poses' frame's (0, 0)
+    projector: Literal["local_cartesian", "utm"] = "local_cartesian"  # east-north-up, or UTM less the origin
+
+    def __post_init__(self):
+        object.__setattr__(self, "origin", tuple(float(v) for v in self.origin))
+        if len(self.origin) != 2 or not (-90 <= self.origin[0] <= 90 and -180 <= self.origin[1] <= 180):
+            raise ValueError(f"origin: expected [lat, lon] in degrees, got {list(self.origin)}")
+        if self.projector not in ("local_cartesian", "utm"):
+            raise ValueError(f"projector: expected local_cartesian or utm, got {self.projector!r}")
+
+
+@dataclass(frozen=True)
+class TracksSpec:
+    """The topic of the other agents and static objects (params `score.tracks`): kind scene_update is a
+    foxglove.SceneUpdate of cubes (the world's /scene/objects), detection3d a vision_msgs/msg/
+    Detection3DArray (truckvla.scoring.tracks)."""
+
+    topic: str
+    kind: Literal["scene_update", "detection3d"] = "scene_update"
+
+    def __post_init__(self):
+        if self.kind not in ("scene_update", "detection3d"):
+            raise ValueError(f"kind: expected scene_update or detection3d, got {self.kind!r}")
+
+
+@dataclass(frozen=True)
 class ScoreConfig:
     """Stage `score`: Truck-PDMS of every evaluated rollout in its logged test scene (data/score/)."""
 
@@ -454,6 +486,8 @@ class ScoreConfig:
     comfort: ComfortConfig
     tracker: TrackerConfig
     figure_windows: int  # test windows drawn in the qualitative footprint figure
+    map: MapSpec | None = None  # every test log's Lanelet2 map (None: a table row's, else the world's)
+    tracks: TracksSpec | None = None  # None: the SceneUpdate on ingest.topics.scene
 
     def __post_init__(self):
         for name in ("ttc_bound_s", "ttc_step_s", "stopped_speed", "figure_windows"):

@@ -10,7 +10,9 @@ with one row per log:
 A row is found by `file` (the log's file name) or else by `scenario_id` (matched against the log's
 record); `family` and `vehicle` are required, `scenario_id` defaults to the file name without
 `.mcap`, and `corpus` (optional) is the split hint: a log found in another corpus directory is
-rejected. Values that both the record and the row give must agree.
+rejected. Values that both the record and the row give must agree. `map` (optional: a Lanelet2 .osm,
+relative to the table), `map_origin` ("lat lon" of the poses' frame) and `map_projector` (local_cartesian
+or utm) name the log's map for the score stage (truckvla.scoring.windows.table_map).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from truckvla.logs.errors import LogError
 from truckvla.logs.topics import FAMILIES, REQUIRED_METADATA_KEYS, VEHICLES
 
 KEY_COLUMNS = ("file", "scenario_id")
-COLUMNS = ("file", "scenario_id", "family", "vehicle", "corpus")
+COLUMNS = ("file", "scenario_id", "family", "vehicle", "corpus", "map", "map_origin", "map_projector")
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,8 @@ class LoggedScene:
     ego_t: np.ndarray  # (E,) stamps of the messages with an ego entity
     ego_yaw: np.ndarray  # (E,) tractor (or car) yaw, unwrapped
     trailer_yaw: np.ndarray  # (E,) trailer yaw, unwrapped; NaN for a car
+    static_kind: tuple[str, ...] | None = None  # class of each static box, where the tracks carry one
+    ego_xy: np.ndarray | None = None  # (E, 2) centre of the ego's (tractor's) cube, where the scene has it
 
     @property
     def articulated(self) -> bool:
@@ -107,7 +109,7 @@ def read_scene(log: RawLog) -> LoggedScene:
         )
     order = np.argsort(log.scene_t, kind="stable")
     tracks: dict[str, list] = {}
-    ego_t, ego_yaw, trailer_yaw = [], [], []
+    ego_t, ego_yaw, trailer_yaw, ego_xy = [], [], [], []
     statics = None
     lines: tuple[np.ndarray, ...] = ()
     for k in order:
@@ -121,6 +123,7 @@ def read_scene(log: RawLog) -> LoggedScene:
         if len(ego):
             ego_t.append(t)
             ego_yaw.append(ego[0, 2])
+            ego_xy.append(ego[0, :2])
             trailer_yaw.append(ego[1, 2] if len(ego) > 1 else np.nan)
         for i in np.flatnonzero(np.char.startswith(ids.astype(str), ACTOR_PREFIX)):
             tracks.setdefault(str(ids[i]), []).append((t, snap.boxes[i]))
@@ -140,6 +143,7 @@ def read_scene(log: RawLog) -> LoggedScene:
         ego_t=np.array(ego_t),
         ego_yaw=np.unwrap(np.array(ego_yaw)),
         trailer_yaw=np.unwrap(trailer_yaw) if np.isfinite(trailer_yaw).all() else trailer_yaw,
+        ego_xy=np.array(ego_xy).reshape(-1, 2),
     )
 
 

@@ -29,7 +29,6 @@ from truckvla.scoring.planning_score import WindowScene, comfort_steps, score_ro
 from truckvla.scoring.scene import ScoringScene
 from truckvla.scoring.tracker import Rollout
 from truckvla.timebase import DT
-from truckvla.world.road import to_road
 from truckvla.world.vehicles import box_corners, boxes_overlap, footprint_boxes
 
 EVENTS = ("collision", "static_collision", "closed_intrusion_m2", "road_edge_m2", "progress_ratio",
@@ -53,7 +52,7 @@ def agent_boxes(actors, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
 
 def progress_m(scene: ScoringScene, xy: np.ndarray) -> float:
     """Distance along the road from the first to the last of the points (N, 2)."""
-    s, _ = to_road(scene.scenario.road, xy[[0, -1], 0], xy[[0, -1], 1])
+    s = scene.progress(xy[[0, -1]])
     return float(s[1] - s[0])
 
 

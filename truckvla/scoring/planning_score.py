@@ -39,7 +39,6 @@ from truckvla.config import ScoreConfig
 from truckvla.scoring.scene import ScoringScene
 from truckvla.scoring.tracker import Rollout, savgol
 from truckvla.timebase import DT
-from truckvla.world.road import to_road
 from truckvla.world.vehicles import G, box_corners, boxes_overlap, footprint_boxes, point_box_distance
 
 SUBSCORES = ("nc", "dac", "ttc", "ep", "comfort", "pdms")
@@ -79,26 +78,32 @@ def score_rollout(rollout: Rollout, ws: WindowScene, cfg: ScoreConfig, expert_pr
     st = rollout.states
     fp = footprint_boxes(st[:, :3], st[:, 3], "truck")  # (T, 2, 5): tractor, trailer
     polys = shapely.polygons(box_corners(fp))
-    inside = shapely.covered_by(polys, ws.scene.drivable)  # (T, 2)
-    lanes = ws.scene.lane_index(*box_corners(fp).reshape(-1, 2).T).reshape(len(fp), -1)
-    straddling = lanes.min(1) != lanes.max(1)
+    has_map = ws.scene.road is not None
+    if has_map:
+        inside = shapely.covered_by(polys, ws.scene.drivable)  # (T, 2)
+        lanes = ws.scene.lane_index(*box_corners(fp).reshape(-1, 2).T).reshape(len(fp), -1)
+        side_at_fault = (lanes.min(1) != lanes.max(1)) | ~inside.all(1)  # straddling or off the area
+    else:  # no map: whether a side contact is at fault cannot be told (NC is then not given)
+        inside, side_at_fault = np.ones(polys.shape, dtype=bool), None
     violations = []
 
-    nc, contacts = _no_collision(fp, st, ws, cfg, straddling | ~inside.all(1))
+    nc, contacts = _no_collision(fp, st, ws, cfg, side_at_fault)
+    if not ws.scene.has_agents:
+        nc = math.nan
     violations += contacts
-    dac = float(inside.all())
-    if not dac:
+    dac = float(inside.all()) if has_map else math.nan
+    if dac == 0.0:
         k = int(np.flatnonzero(~inside.all(1))[0])
         part = int(np.flatnonzero(~inside[k])[0])
         where = shapely.difference(polys[k, part], ws.scene.drivable).representative_point()
         violations.append(("off drivable area", k, np.array([where.x, where.y])))
-    offroad = _outside_area(polys[~inside], ws)  # a footprint inside adds nothing outside
-    trailer_offroad = _outside_area(polys[:, 1][~inside[:, 1]], ws)
+    offroad = _outside_area(polys[~inside], ws) if has_map else math.nan  # inside adds nothing outside
+    trailer_offroad = _outside_area(polys[:, 1][~inside[:, 1]], ws) if has_map else math.nan
 
     clearance, strikes, strike = _devices(fp, ws)
     if strike is not None:
         violations.append(("device strike", *strike))
-    ttc = _ttc(fp, st, ws, cfg)
+    ttc = _ttc(fp, st, ws, cfg) if ws.scene.has_agents else math.nan
 
     progress = _progress(st, ws)
     if expert_progress is None or expert_progress < cfg.min_progress_m:
@@ -120,13 +125,14 @@ def score_rollout(rollout: Rollout, ws: WindowScene, cfg: ScoreConfig, expert_pr
     }
 
 
-def _no_collision(fp, st, ws: WindowScene, cfg: ScoreConfig, side_at_fault: np.ndarray):
-    """NC and the at-fault contacts [(kind, step, xy)]."""
+def _no_collision(fp, st, ws: WindowScene, cfg: ScoreConfig, side_at_fault: np.ndarray | None):
+    """NC and the at-fault contacts [(kind, step, xy)]; side_at_fault None (no map): a side contact's
+    fault is undecided, and NC is NaN unless an at-fault agent contact already makes it 0."""
     n_steps = len(fp)
     agents = boxes_overlap(fp[:, :, None, :], ws.agents[:, None, :, :]) & ws.agent_valid[:, None, :]
     statics = boxes_overlap(fp[:, :, None, :], ws.statics[None, None, :, :])
     front = _front_face(fp[:, 0])
-    fault_agent = fault_static = False
+    fault_agent = fault_static = undecided = False
     contacts = []
     for hits, boxes, speeds, is_agent in (
         (agents, ws.agents, np.hypot(*ws.agent_velocity.transpose(2, 0, 1)), True),
@@ -141,11 +147,15 @@ def _no_collision(fp, st, ws: WindowScene, cfg: ScoreConfig, side_at_fault: np.n
                 continue
             stopped = speeds is None or speeds[k, j] < cfg.stopped_speed
             frontal = bool(boxes_overlap(front[k], obj))
-            if stopped or frontal or side_at_fault[k]:
+            if stopped or frontal or (side_at_fault is not None and side_at_fault[k]):
                 fault_agent |= is_agent
                 fault_static |= not is_agent
                 contacts.append(("collision" if is_agent else "static collision", k, obj[:2]))
-    return (0.0 if fault_agent else 0.5 if fault_static else 1.0), contacts
+            elif side_at_fault is None:
+                undecided = True
+    if fault_agent:
+        return 0.0, contacts
+    return (math.nan if undecided else 0.5 if fault_static else 1.0), contacts
 
 
 def _front_face(tractor: np.ndarray) -> np.ndarray:
@@ -223,7 +233,7 @@ def _ttc(fp, st, ws: WindowScene, cfg: ScoreConfig) -> float:
 
 
 def _progress(st, ws: WindowScene) -> float:
-    s, _ = to_road(ws.scene.scenario.road, st[[0, -1], 0], st[[0, -1], 1])
+    s = ws.scene.progress(st[[0, -1], :2])
     return float(s[1] - s[0])
 
 

@@ -1,19 +1,22 @@
-"""The scene a plan is scored in: the logged scene plus the drivable area, in the world frame.
+"""The scene a plan is scored in: the logged agents and statics, and the road from a Lanelet2 map.
 
-What comes from the log (truckvla.logs.scene): the static objects' boxes, every actor's track, the
-ego's articulation at t0. What the logs do not carry, the drivable area and its exclusions, comes
-from the scenario spec the log's metadata names (family, vehicle, world_seed, duration_s): the
-world's layout is a pure function of the spec (truckvla.world.scenarios.make_scenario), so it is
-rebuilt here and checked against the log (the logged static cubes must be the layout's, the logged
-reference road line the layout's road) before it is used. A log whose spec cannot be rebuilt, or whose
-rebuilt layout does not match what it logged, is not scored (SceneMissing says why).
+Everything is in the frame of the logged poses. The agents (pose, footprint and velocity over time)
+and static objects come from the log's tracks topic (truckvla.logs.scene: the world's foxglove
+SceneUpdate; truckvla.logs.tracks: vision_msgs Detection3DArray). The road (lanes, drivable area,
+closed regions, the progress reference) comes from a Lanelet2 map (truckvla.scoring.road_map):
 
-Drivable area = the travelled way (lane 0's right edge to the last lane's left edge, moved with a
-work zone's lane shift; shoulders are not lanes, as in nuPlan/NAVSIM maps) minus every closed region
-of a work zone or incident: the full-width band from `s_full` to `s_end`, and over the taper
-(`s_start`..`s_full`) a wedge growing linearly, as the taper's devices do, from the band's far side
-on the travelled way (where the devices start) to the full band; beyond the travelled way (the
-shoulder) a band is closed from `s_start` on.
+- a map named for the log (score.map, or the scenario table's map column): read with lanelet2 and
+  checked against the logged ego path (road_map.check_alignment) before it is used;
+- else, for a synthetic log, the embedded world's map of the scenario its metadata names (family,
+  vehicle, world_seed, duration_s): the layout is a pure function of the spec
+  (truckvla.world.scenarios.make_scenario), so it is rebuilt, checked against the log (the logged
+  static cubes must be the layout's, the logged reference road line the layout's road) and turned
+  into the same Lanelet2 map the world writes (truckvla.world.lanelet_map), in memory, over the
+  stretch of road around the drive;
+- else the log has no map: what needs one (DAC, the lane rule of NC) is not scored, and `missing` says so.
+
+A log whose spec cannot be rebuilt, whose rebuilt layout does not match what it logged, or whose map
+does not align with its ego path is not scored (SceneMissing says why).
 """
 
 from __future__ import annotations
@@ -24,35 +27,59 @@ import numpy as np
 import shapely
 
 from truckvla.logs.scene import LoggedScene, SceneMissing
+from truckvla.scoring.road_map import MapError, RoadMap, check_alignment, road_map
+from truckvla.world.lanelet_map import scenario_lanelet_map
 from truckvla.world.road import to_road
-from truckvla.world.scenarios import Closure, Scenario, closure_band, make_scenario
+from truckvla.world.scenarios import Scenario, make_scenario
 from truckvla.world.types import ScenarioSpec
 
-DEVICE_KINDS = ("cone", "barrel", "flare")  # channelizing devices (the world's drum is its "barrel")
+DEVICE_KINDS = ("cone", "barrel", "drum", "flare")  # channelizing devices (the world's drum is its "barrel")
 MATCH_TOLERANCE_M = 0.01  # logged vs rebuilt static positions (both are doubles of the same numbers)
 ROAD_TOLERANCE_M = 0.05  # logged reference line vs the rebuilt road (10 m polyline vs the 0.5 m samples)
-MARGIN_BEHIND_M, MARGIN_AHEAD_M = 80.0, 320.0  # drivable area built this far around the logged drive
+MARGIN_BEHIND_M, MARGIN_AHEAD_M = 80.0, 320.0  # the world's map is built this far around the logged drive
+NO_MAP = "no map: DAC not scored, nor NC where a side contact needs the lane rule (Truck-PDMS not given)"
+NO_TRACKS = "no tracks: NC and TTC not scored (Truck-PDMS not given)"
+NO_KINDS = "the statics carry no class: device clearance and strikes not scored"
+_EMPTY = shapely.GeometryCollection()
 
 
 @dataclass(frozen=True)
 class ScoringScene:
     logged: LoggedScene
-    scenario: Scenario  # the rebuilt layout (road, closures, lane shift)
-    drivable: shapely.Geometry  # world frame, prepared
-    lanes: shapely.Geometry  # the travelled way alone (no exclusions)
-    closed: tuple[shapely.Geometry, ...]  # closed regions (world frame), for drawing
-    static_kind: tuple[str, ...]  # kind of each logged static box
+    road: RoadMap | None  # None: the log has no map
+    reference: shapely.LineString  # what progress is measured along (the map's, else the logged path)
+    static_kind: tuple[str, ...]  # kind of each logged static box ("unknown" where the log has none)
     is_device: np.ndarray  # (S,) bool: cone, drum or flare
+    scenario: Scenario | None = None  # the rebuilt world layout (synthetic logs scored on the world's map)
+    has_agents: bool = True  # the log has a tracks topic (False: NC and TTC are not scored)
+    missing: tuple[str, ...] = ()  # what the log lacks, and what is not scored for it
+
+    @property
+    def drivable(self) -> shapely.Geometry:
+        return _EMPTY if self.road is None else self.road.drivable
+
+    @property
+    def lanes(self) -> shapely.Geometry:
+        """The travelled way alone (no exclusions)."""
+        return _EMPTY if self.road is None else self.road.travelled
+
+    @property
+    def closed(self) -> tuple[shapely.Geometry, ...]:
+        return () if self.road is None else self.road.closed
 
     @property
     def devices(self) -> np.ndarray:
         return self.logged.statics[self.is_device]
 
-    def lane_index(self, x: np.ndarray, y: np.ndarray, s_guess: np.ndarray | None = None) -> np.ndarray:
-        """Lane of world points (0 = rightmost; < 0 or >= n_lanes off the travelled way)."""
-        road = self.scenario.road
-        s, d = to_road(road, x, y, s_guess)
-        return np.floor((d - np.interp(s, road.s, self.scenario.shift)) / road.lane_width).astype(int)
+    def lane_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Lane of world points (-1 off every lane); the map's lane polygons."""
+        if self.road is None:
+            raise ValueError(f"{self.logged.path}: {NO_MAP}")
+        return self.road.lane_index(x, y)
+
+    def progress(self, xy: np.ndarray) -> np.ndarray:
+        """Arc length along the progress reference of each point (N, 2)."""
+        return shapely.line_locate_point(self.reference, shapely.points(np.asarray(xy, dtype=float)))
 
 
 def spec_of(logged: LoggedScene) -> ScenarioSpec:
@@ -70,30 +97,62 @@ def spec_of(logged: LoggedScene) -> ScenarioSpec:
                            ) from None
 
 
-def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray) -> ScoringScene:
-    """Rebuild and check the layout of the log's spec; `ego_xy` (N, 2) are the logged ego positions."""
+def is_synthetic(logged: LoggedScene) -> bool:
+    """The log names a world spec (world_seed is only ever written by the world)."""
+    return bool(logged.metadata.get("world_seed"))
+
+
+def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray, road: RoadMap | None = None,
+                  has_agents: bool = True) -> ScoringScene:
+    """The scene of a log: `ego_xy` (N, 2) are the logged ego positions, `road` the map named for the
+    log (None: the world's map for a synthetic log, else no map)."""
     if not logged.articulated:
         raise SceneMissing(logged.path, "the ego is not a tractor-semitrailer (its scene entity has one "
                                         "cube): Truck-PDMS scores articulated trucks only")
+    missing = [] if has_agents else [NO_TRACKS]
+    scn = None
+    if road is not None:
+        try:
+            check_alignment(road, ego_xy, logged.path)
+        except MapError as e:
+            raise SceneMissing(logged.path, f"map {e.path}: {e.reason}") from None
+        kinds = logged.static_kind
+        if kinds is None and is_synthetic(logged):  # the world's SceneUpdate: the spec knows the kinds
+            scn = _rebuild(logged)
+            kinds = _match_statics(logged, scn)
+    elif is_synthetic(logged):
+        scn = _rebuild(logged)
+        kinds = _match_statics(logged, scn)
+        _check_road(logged, scn)
+        road = _world_map(logged, scn, ego_xy)
+    else:
+        kinds = logged.static_kind
+        missing.append(NO_MAP)
+    if kinds is None:
+        kinds = ("unknown",) * len(logged.statics)
+        if len(logged.statics):
+            missing.append(NO_KINDS)
+    reference = road.reference(ego_xy[0]) if road is not None else shapely.LineString(ego_xy[:, :2])
+    is_device = np.array([k in DEVICE_KINDS for k in kinds], dtype=bool)
+    return ScoringScene(logged, road, reference, tuple(kinds), is_device, scn, has_agents, tuple(missing))
+
+
+def _rebuild(logged: LoggedScene) -> Scenario:
     spec = spec_of(logged)
     try:
-        scn = make_scenario(spec)
+        return make_scenario(spec)
     except ValueError as e:
         raise SceneMissing(logged.path, f"the world cannot rebuild scenario {spec.scenario_id}: {e}"
                            ) from None
-    kinds = _match_statics(logged, scn)
-    _check_road(logged, scn)
+
+
+def _world_map(logged: LoggedScene, scn: Scenario, ego_xy: np.ndarray) -> RoadMap:
     s_ego, _ = to_road(scn.road, ego_xy[:, 0], ego_xy[:, 1])
     s_lo = max(float(scn.road.s[0]), float(s_ego.min()) - MARGIN_BEHIND_M)
     s_hi = min(float(scn.road.s[-1]), float(s_ego.max()) + MARGIN_AHEAD_M)
-    lanes = _band(scn, np.arange(s_lo, s_hi, 1.0), 0.0, scn.road.n_lanes * scn.road.lane_width, shifted=True)
     start_lane = int(logged.metadata.get("ego_start_lane", scn.ego_lane))
-    regions = (_closed_region(scn, c, start_lane, s_lo, s_hi) for c in scn.closures)
-    closed = tuple(r for r in regions if r is not None)
-    drivable = lanes.difference(shapely.union_all(closed)) if closed else lanes
-    shapely.prepare(drivable)
-    is_device = np.array([k in DEVICE_KINDS for k in kinds], dtype=bool)
-    return ScoringScene(logged, scn, drivable, lanes, closed, kinds, is_device)
+    llmap = scenario_lanelet_map(scn, start_lane, s_lo, s_hi)
+    return road_map(llmap, f"the world's map of {scn.spec.scenario_id} (world_seed {scn.spec.seed})")
 
 
 def _match_statics(logged: LoggedScene, scn: Scenario) -> tuple[str, ...]:
@@ -119,41 +178,3 @@ def _check_road(logged: LoggedScene, scn: Scenario) -> None:
         raise SceneMissing(logged.path, f"the logged road is {np.abs(d).max():.2f} m off the world spec's "
                                         "road: the world code changed since the log was written; "
                                         "re-run synth")
-
-
-def _band(scn: Scenario, s: np.ndarray, d_lo, d_hi, shifted: bool) -> shapely.Geometry:
-    sh = np.interp(s, scn.road.s, scn.shift) if shifted else 0.0
-    lo = np.broadcast_to(d_lo + sh, s.shape)
-    hi = np.broadcast_to(d_hi + sh, s.shape)
-    x0, y0, _ = scn.road.to_world(s, lo)
-    x1, y1, _ = scn.road.to_world(s, hi)
-    ring = np.concatenate([np.stack([x0, y0], 1), np.stack([x1, y1], 1)[::-1]])
-    return shapely.make_valid(shapely.Polygon(ring))
-
-
-def _closed_region(scn: Scenario, c: Closure, start_lane: int, s_lo: float, s_hi: float):
-    a, b = max(c.s_start, s_lo), min(c.s_end, s_hi)
-    if not b > a:
-        return None
-    s = np.unique(np.concatenate([np.arange(a, b, 1.0), [b], [c.s_full] if a < c.s_full < b else []]))
-    lo, hi = closure_band(scn, c, s)
-    width = scn.road.n_lanes * scn.road.lane_width
-    if c.d_lo <= 0.0:
-        far_low = True  # the band takes the right edge: its taper starts there
-    elif c.d_hi >= width:
-        far_low = False
-    else:  # a middle lane: the taper starts on the side away from the ego (truckvla.world.scenarios)
-        far_low = start_lane > c.lanes[0] if c.lanes else True
-    # the taper's devices start on the travelled way's edge (or the lane's far edge), not beyond it
-    grow = np.clip((s - c.s_start) / max(c.s_full - c.s_start, 1e-6), 0.0, 1.0)
-    sh = np.interp(s, scn.road.s, scn.shift)
-    if far_low:
-        edge = np.maximum(lo, sh)
-        hi = edge + grow * (hi - edge)
-    else:
-        edge = np.minimum(hi, width + sh)
-        lo = edge - grow * (edge - lo)
-    x0, y0, _ = scn.road.to_world(s, lo)
-    x1, y1, _ = scn.road.to_world(s, hi)
-    ring = np.concatenate([np.stack([x0, y0], 1), np.stack([x1, y1], 1)[::-1]])
-    return shapely.make_valid(shapely.Polygon(ring))

@@ -3,19 +3,22 @@ whose simulated progress EP is measured against) and any number of predicted tra
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
-from truckvla.config import ScoreConfig
+from truckvla.config import MapSpec, ScoreConfig, TracksSpec
 from truckvla.logs.mcap_reader import RawLog, read_log
 from truckvla.logs.scenarios import ScenarioTable
-from truckvla.logs.scene import read_scene
+from truckvla.logs.scene import SceneMissing, read_scene
 from truckvla.logs.topics import DEFAULT_TOPICS, TopicMap
 from truckvla.logs.windows import interpolate_poses
 from truckvla.scoring.planning_score import score_rollout, window_scene
+from truckvla.scoring.road_map import MapError, load_map, road_map
 from truckvla.scoring.scene import ScoringScene, scoring_scene
 from truckvla.scoring.tracker import Rollout, initial_state, local_to_world, track
+from truckvla.scoring.tracks import check_scene_frame, ego_scene, read_detections
 
 LOGGED = "logged"  # the key of the logged future among a window's plans
 
@@ -26,10 +29,49 @@ class LoadedLog:
     scene: ScoringScene
 
 
-def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTable | None = None) -> LoadedLog:
-    """The log and its scoring scene; LogError (unreadable) or SceneMissing (no usable scene)."""
+def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTable | None = None,
+             map_source: MapSpec | None = None, tracks: TracksSpec | None = None) -> LoadedLog:
+    """The log and its scoring scene; LogError (unreadable) or SceneMissing (no usable scene).
+
+    map_source: the log's Lanelet2 map (None: the scenario table row's `map`/`map_origin`, else the
+    world's map for a synthetic log, else none). tracks: the agents' topic (None: the SceneUpdate on
+    topic_map.scene)."""
+    if tracks is not None and tracks.kind == "scene_update":
+        topic_map = replace(topic_map, scene=tracks.topic)
     log = read_log(path, topic_map, read_scene=True, scenarios=scenarios)
-    return LoadedLog(log, scoring_scene(read_scene(log), log.pose[:, :2]))
+    map_source = map_source or table_map(log, scenarios)
+    road = None
+    if map_source is not None:
+        try:
+            road = road_map(load_map(map_source), map_source.path)
+        except MapError as e:
+            raise SceneMissing(log.path, f"map {e.path}: {e.reason}") from None
+    if tracks is not None and tracks.kind == "detection3d":
+        logged = read_detections(log, tracks, topic_map.pose.world_frame, topic_map.time_source)
+        has_agents = True
+    elif len(log.scene):
+        logged, has_agents = read_scene(log), True
+        check_scene_frame(logged, log)
+    elif road is not None:  # a map and no tracks: what needs no agents is scored
+        logged, has_agents = ego_scene(log), False
+    else:
+        logged, has_agents = read_scene(log), True  # raises: no scene ground truth
+    return LoadedLog(log, scoring_scene(logged, log.pose[:, :2], road, has_agents))
+
+
+def table_map(log: RawLog, scenarios: ScenarioTable | None) -> MapSpec | None:
+    """The map a scenario-table row names (`map`, relative to the table; `map_origin` "lat lon";
+    optional `map_projector`), or None."""
+    meta = log.metadata
+    if not meta.get("map"):
+        return None
+    base = Path(scenarios.path).parent if scenarios is not None else Path(".")
+    try:
+        origin = [float(v) for v in meta.get("map_origin", "").replace(",", " ").split()]
+        return MapSpec(str(base / meta["map"]), tuple(origin), meta.get("map_projector", "local_cartesian"))
+    except ValueError as e:
+        raise SceneMissing(log.path, f"scenario table: map {meta['map']!r} needs map_origin \"lat lon\" "
+                                     f"(and map_projector local_cartesian or utm): {e}") from None
 
 
 @dataclass(frozen=True)
