@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import base64
+import importlib.util
 import json
 import os
 import shutil
@@ -141,6 +142,9 @@ def screenshot(root: Path, out: Path, size: tuple[int, int] = (1500, 1000)) -> P
     chromium = shutil.which("chromium")
     if chromium is None:
         raise SystemExit("error: no chromium on PATH: apt-get install -y chromium")
+    if importlib.util.find_spec("websockets") is None:
+        raise SystemExit("error: the screenshot needs the websockets package: "
+                         "pip install 'truckvla[screenshot]'")
     experiment, runs = model_runs(root)
     port, devtools = _free_port(), _free_port()
     with tempfile.TemporaryDirectory() as tmp:

@@ -109,6 +109,22 @@ def test_the_openvino_runtime_computes_the_torch_features(backbone, drive_images
         EfficientNetLite0(**_kwargs(runtime="onnx"))
 
 
+def test_without_the_openvino_package_the_backbone_runs_in_torch_and_says_so(drive_images, monkeypatch):
+    """openvino is an optional extra: where it is missing, embed.runtime: openvino falls back to torch
+    (the same tokens) with a warning naming the extra, instead of failing the stage."""
+    import importlib.util
+
+    windows, history, _ = drive_images
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "openvino" else
+                        find_spec(name, *a))
+    fallback = EfficientNetLite0(**_kwargs(runtime="openvino"))
+    with pytest.warns(RuntimeWarning, match=r"truckvla\[openvino\]"):
+        assert isinstance(fallback.features, Lite0Features)
+    expected = EfficientNetLite0(**_kwargs(runtime="torch")).encode(windows, history)
+    assert torch.equal(fallback.encode(windows, history), expected)
+
+
 def test_the_tf_lite_normalization_matches_the_weights_better_than_imagenet(drive_images):
     """The stem BatchNorm's running statistics say which input scaling the weights were trained with."""
     windows, _, _ = drive_images

@@ -99,6 +99,16 @@ def test_out_of_range_values_are_refused_with_the_key():
     assert "synth.targeted.accident: must be >= 0" in _error(data)
 
 
+@pytest.mark.parametrize("key, value, fixed", [("history", 12, 16), ("future", 80, 64)])
+def test_window_lengths_that_contradict_the_time_base_are_refused_with_the_key(key, value, fixed):
+    """The action space has truckvla.timebase's N_HISTORY / N_FUTURE poses; ingest.window must agree."""
+    data = raw()
+    data["ingest"]["window"][key] = value
+    expected = (f"ingest.window.{key}: the action space has {fixed} poses here (truckvla.timebase), "
+                f"got {value}")
+    assert expected in _error(data)
+
+
 def test_unknown_profile_and_bad_override_keys_are_refused():
     data = raw()
     data["profile"] = "fast"

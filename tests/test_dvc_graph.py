@@ -226,3 +226,43 @@ def test_each_model_name_is_defined_once_in_the_code():
         literal = re.compile(rf"[\"']{re.escape(m.name)}[\"']")
         where = [p.relative_to(REPO).as_posix() for p in first_party_files() if literal.search(p.read_text())]
         assert where == ["stages/lib/catalog.py"], f"model {m.name!r} is written as a string in {where}"
+
+
+def _import_nodes(path: Path):
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in PACKAGES:
+            yield node.module, [a.name for a in node.names]
+        elif isinstance(node, ast.Import):
+            yield from ((a.name, []) for a in node.names if a.name.split(".")[0] in PACKAGES)
+
+
+def test_stage_entry_modules_hold_only_main_and_nobody_imports_them():
+    """A DVC entry module (`python -m stages.<name>`) defines main and nothing else; its work lives in
+    stages/lib/, so no other code (truckvla, stages, pipeline, bench, experiments) imports an entry module.
+    Tests may import one to run its main."""
+    entries = {s["module"] for s in dvc_stages().values()}
+    for module in entries:
+        tree = ast.parse(module_file(module).read_text())
+        defined = [n.name for n in tree.body if isinstance(n, ast.FunctionDef | ast.ClassDef)]
+        assigned = [t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets
+                    if isinstance(t, ast.Name)]
+        assert defined == ["main"] and not assigned, (
+            f"{module}: an entry module holds only main (it defines {defined + assigned}): move the rest "
+            "into stages/lib/")
+    users = [*first_party_files(), *sorted((REPO / "bench").glob("*.py")),
+             *sorted((REPO / "experiments").rglob("*.py"))]
+    for path in users:
+        for module, names in _import_nodes(path):
+            hit = {module} | {f"{module}.{n}" for n in names}
+            assert not hit & entries or module_name(path) == module, (
+                f"{path.relative_to(REPO)} imports the stage entry module {sorted(hit & entries)}: import its "
+                "work from stages/lib/ instead")
+
+
+def test_bench_and_experiments_import_no_private_name():
+    """bench/ and experiments/ use the packages' public names only (a leading underscore is private)."""
+    for path in [*sorted((REPO / "bench").glob("*.py")), *sorted((REPO / "experiments").rglob("*.py"))]:
+        for module, names in _import_nodes(path):
+            private = [n for n in [*module.split("."), *names] if n.startswith("_") and n != "__future__"]
+            assert not private, (f"{path.relative_to(REPO)} imports the private {private} from {module}: "
+                                 "make it public where it is defined, or do without it")

@@ -12,7 +12,8 @@ CPU runtime (``runtime``, params ``embed.runtime``): "openvino" compiles that fo
 OpenVINO's CPU plugin for the fixed 16-image input at fp32 and the torch thread count; on this project's
 machines its features are bit-identical to torch's and it runs ~1.8x faster on one thread
 (bench/embed.py, tests/test_backbones.py). "torch" runs the network in torch. On a GPU it is always
-torch. The runtime is how, not what: it is not part of the backbone id.
+torch, and so it is, with a warning, where the optional openvino package is not installed
+(`pip install 'truckvla[openvino]'`). The runtime is how, not what: it is not part of the backbone id.
 
 Preprocessing: RGB uint8 -> (x - 127) / 128, the TF EfficientNet-Lite convention these converted
 weights were trained with (the stem's BatchNorm statistics match it far better than the
@@ -41,6 +42,8 @@ depend on which other windows are embedded in the same run (bit-identical on a g
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import warnings
 from functools import cache, cached_property
 from importlib.metadata import version
 from pathlib import Path
@@ -220,7 +223,13 @@ class EfficientNetLite0(FrozenBackbone):
     def features(self) -> Lite0Features | OpenVINOFeatures:
         net = Lite0Features(load_lite0(self.input_size))
         net = net.to(self.device, memory_format=torch.channels_last)
-        return OpenVINOFeatures(net) if self.runtime == "openvino" and self.device.type == "cpu" else net
+        if self.runtime == "openvino" and self.device.type == "cpu":
+            if importlib.util.find_spec("openvino") is not None:
+                return OpenVINOFeatures(net)
+            warnings.warn("embed.runtime: openvino, but the openvino package is not installed (pip install "
+                          "'truckvla[openvino]'): the backbone runs in torch (the same features, slower)",
+                          RuntimeWarning, stacklevel=2)
+        return net
 
     @cached_property
     def projection(self) -> Tensor:
