@@ -11,8 +11,13 @@ Writes data/score/:
                       "claims", "unscorable", "wall_s", ...} (DVC metrics; mean +- std over seeds)
   per_window.parquet  one row per (method, seed, window): sub-scores, measures, first violation, ADE
   footprints.png      the qualitative figure: simulated footprints of Base, SFT and FVS over the scene
-Logs without scene ground truth (recorded drives) are listed under "unscorable" with the reason; their
-windows are not scored. A plan with non-finite waypoints is listed under "unscorable_plans".
+The road comes from a Lanelet2 map (score.map, or a scenario-table row's map; else, for a synthetic log,
+the world's map of its scenario), the agents from the tracks topic (score.tracks; default the
+SceneUpdate on /scene/objects): truckvla.scoring.scene. A log with neither map nor tracks, or whose map
+or tracks do not align with its poses, is listed under "unscorable" with the reason; its windows are
+not scored. A log that lacks one of them is scored on what it has and listed under "incomplete" with
+what is not scored (e.g. "no map: DAC not scored"); its Truck-PDMS is not given. A plan with non-finite
+waypoints is listed under "unscorable_plans".
 """
 
 from __future__ import annotations
@@ -70,15 +75,18 @@ def main() -> None:
                              "re-run ingest (dvc repro ingest)")
         by_log[files[name]].append(r)
 
-    rows, unscorable, bad_plans, figure = [], [], [], []
+    rows, unscorable, incomplete, bad_plans, figure = [], [], [], [], []
     for path, log_windows in tqdm(sorted(by_log.items()), desc="score", unit="log"):
         try:
-            loaded = load_log(path, topics, table)
+            loaded = load_log(path, topics, table, map_source=p.score.map, tracks=p.score.tracks)
         except (LogError, SceneMissing) as e:
             reason = e.reason if isinstance(e, SceneMissing) else str(e)
             unscorable.append({"file": path, "scenario_id": log_windows[0]["scenario_id"],
                                "windows": len(log_windows), "reason": reason})
             continue
+        if loaded.scene.missing:
+            incomplete.append({"file": path, "scenario_id": log_windows[0]["scenario_id"],
+                               "windows": len(log_windows), "missing": list(loaded.scene.missing)})
         for r in sorted(log_windows, key=lambda r: r["t0"]):
             j = eval_index.get(r["window_id"])
             window_plans = {} if j is None else {key: v[j] for key, v in plans.items()}
@@ -101,10 +109,12 @@ def main() -> None:
     pq.write_table(pa.Table.from_pylist(rows), OUT / "per_window.parquet")
     draw_footprints(figure, OUT / "footprints.png", p.score.figure_windows)
     payload = summarize(rows, unscorable, seeds, seeds_note, len(windows), wall)
+    payload["incomplete"] = incomplete
     payload["unscorable_plans"] = bad_plans
     write_json(OUT / "metrics.json", payload)
     n_scored = payload["protocol"]["windows_scored"]
-    print(f"score: {len(rows)} rollouts in {n_scored} windows ({len(unscorable)} logs unscorable) in "
+    print(f"score: {len(rows)} rollouts in {n_scored} windows ({len(unscorable)} logs unscorable, "
+          f"{len(incomplete)} incomplete) in "
           f"{wall:.1f} s "
           f"({payload['windows_per_s']:.2f} windows/s, {payload['rollouts_per_s']:.1f} rollouts/s); "
           f"logged expert NC = DAC = 1 on {payload['sanity']['logged_nc_dac_rate']:.1%} of windows")

@@ -6,19 +6,30 @@ scored through their written Lanelet2 maps against the in-memory map the world b
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
+import yaml
 from foreign_scenes import TOPICS, TRACKS, FleetDrive, table_row, write_bag, write_map, write_table
+from safetensors.torch import save_file
 
+import stages.score
+from stages.lib.catalog import CTRV
 from truckvla.baselines import ctrv_predict
 from truckvla.config import MapSpec, TracksSpec, load_params
+from truckvla.logs.mcap_reader import read_log
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.scene import SceneMissing
 from truckvla.logs.topics import TopicMap
 from truckvla.logs.windows import make_windows
+from truckvla.metrics import window_metrics
 from truckvla.scoring.road_map import ALIGN_TOLERANCE_M
 from truckvla.scoring.scene import NO_MAP
 from truckvla.scoring.windows import LOGGED, load_log, score_window
@@ -194,3 +205,67 @@ def test_a_missing_map_file_is_named(world_logs, tmp_path):
     with pytest.raises(SceneMissing, match="does not exist"):
         load_log(world_logs[0], map_source=MapSpec(str(tmp_path / "none.osm"), WORLD_ORIGIN))
 
+
+
+# ---- the score stage on a fleet's test corpus
+
+
+def test_the_score_stage_scores_a_fleets_bags_on_their_maps_and_lists_what_each_lacks(tmp_path, monkeypatch):
+    """Three bags of one corpus: one with its map, one whose table row names none (scored without DAC,
+    listed under incomplete), one whose map is 4 m off (unscorable, with the offset); CTRV as eval's
+    method, the windows as ingest cuts them."""
+    repo = Path(__file__).resolve().parents[1]
+    src = tmp_path / "data/raw/fleet/test"
+    src.mkdir(parents=True)
+    rows_of_table = []
+    for name, shift in (("drive_0412", 0.0), ("drive_0413", None), ("drive_0414", 4.0)):
+        bag = write_bag(tmp_path / "bags" / name, FleetDrive())
+        shutil.copy(bag, src / bag.name)  # the bag's MCAP part, read alone
+        if shift is not None:
+            write_map(src / f"{name}.osm", FleetDrive().road, shift_m=shift)
+        rows_of_table.append(table_row(src / bag.name, f"{name}.osm" if shift is not None else None))
+    table = write_table(src / "scenarios.csv", rows_of_table)
+    raw = yaml.safe_load((repo / "params.yaml").read_text())
+    raw["profile"] = "smoke"
+    raw["ingest"]["sources"]["test"] = str(src.relative_to(tmp_path))
+    raw["ingest"]["scenario_table"] = str(table.relative_to(tmp_path))
+    raw["ingest"]["topics"] = {**raw["ingest"]["topics"], **TOPICS,
+                               "pose": {**raw["ingest"]["topics"]["pose"], **TOPICS["pose"]}}
+    raw["score"]["tracks"] = {"topic": TRACKS, "kind": "detection3d"}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    p = load_params(tmp_path / "params.yaml")
+    sidecar = ScenarioTable.load(table)
+    rows = []
+    for path in sorted(src.glob("*.mcap")):
+        log = read_log(path, TOPIC_MAP, read_scene=False, scenarios=sidecar)
+        rows += make_windows(log, p.ingest.window, "test", dict(TOPIC_MAP.cameras)).rows
+    (tmp_path / "data/windows").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "data/windows/windows.parquet")
+    history = torch.tensor([r["history"] for r in rows], dtype=torch.float64).reshape(len(rows), -1, 3)
+    future = torch.tensor([r["future"] for r in rows], dtype=torch.float32).reshape(len(rows), -1, 3)
+    t_history = (torch.arange(-15, 1, dtype=torch.float64) * 0.1).expand(len(rows), -1)
+    pred = ctrv_predict(history, t_history).float()
+    ade = window_metrics(pred, future)["ade@6.4s"].tolist()
+    ids = [r["window_id"] for r in rows]
+    out = tmp_path / "data/eval"
+    out.mkdir(parents=True)
+    save_file({f"{CTRV.name}@seed0": pred}, str(out / "trajectories.safetensors"),
+              metadata={"window_ids": json.dumps(ids)})
+    pq.write_table(pa.Table.from_pylist([{"method": CTRV.name, "seed": 0, "window_id": w, "ade@6.4s": a}
+                                         for w, a in zip(ids, ade, strict=True)]), out / "per_window.parquet")
+    (out / "metrics.json").write_text(json.dumps({"protocol": {"seeds": [0]}}))
+
+    monkeypatch.chdir(tmp_path)
+    stages.score.main()
+    metrics = json.loads((tmp_path / "data/score/metrics.json").read_text())
+    (unscorable,) = metrics["unscorable"]
+    assert unscorable["scenario_id"] == "drive_0414" and "2.25 m off every lane" in unscorable["reason"]
+    (incomplete,) = metrics["incomplete"]
+    assert incomplete["scenario_id"] == "drive_0413" and incomplete["missing"] == [NO_MAP]
+    assert metrics["sanity"]["logged_nc_dac_rate"] == pytest.approx(0.5)  # drive_0413 has no DAC
+    scored = pq.read_table(tmp_path / "data/score/per_window.parquet").to_pylist()
+    logged = [r for r in scored if r["method"] == LOGGED]
+    assert {r["scenario_id"] for r in logged} == {"drive_0412", "drive_0413"}
+    assert all(r["nc"] == 1.0 and r["dac"] == 1.0 for r in logged if r["scenario_id"] == "drive_0412")
+    assert all(math.isnan(r["pdms"]) for r in scored if r["scenario_id"] == "drive_0413")
+    assert metrics["methods"][LOGGED]["all"]["pdms"]["mean"] > 0.9  # over drive_0412's windows

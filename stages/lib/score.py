@@ -101,7 +101,8 @@ def summarize(rows, unscorable, seeds, seeds_note, n_test_windows, wall) -> dict
     order = [LOGGED] + [m.name for m in CATALOG if m.name in by_method]
     logged = by_method.get(LOGGED, [])
     scored_windows = {r["window_id"] for r in rows if r["method"] != LOGGED}
-    learned = [r for r in rows if r["method"] != LOGGED and r["seed"] == seeds[0] and math.isfinite(r[ADE])]
+    learned = [r for r in rows if r["method"] != LOGGED and r["seed"] == seeds[0] and math.isfinite(r[ADE])
+               and math.isfinite(r["pdms"])]  # a log without a map or tracks has no Truck-PDMS
     correlation = {
         "spearman_ade_pdms_windows": rank_correlation([r[ADE] for r in learned], [r["pdms"] for r in learned],
                                                       [r["scenario_id"] for r in learned]),
@@ -139,7 +140,7 @@ def summarize(rows, unscorable, seeds, seeds_note, n_test_windows, wall) -> dict
 def _method_level(by_method, seed) -> dict:
     names = [m.name for m in CATALOG if m.name in by_method]
     ade = [np.nanmean([r[ADE] for r in by_method[n] if r["seed"] == seed]) for n in names]
-    pdms = [np.mean([r["pdms"] for r in by_method[n] if r["seed"] == seed]) for n in names]
+    pdms = [np.nanmean([r["pdms"] for r in by_method[n] if r["seed"] == seed]) for n in names]
     out = rank_correlation(ade, pdms, names)  # resampling methods: each is its own cluster
     return {**out, "methods": names}
 
@@ -151,7 +152,7 @@ def _claims(by_method, seeds) -> list[dict]:
             continue
         a = {(r["seed"], r["window_id"]): r for r in by_method[new.name]}
         b = {(r["seed"], r["window_id"]): r for r in by_method[ref.name]}
-        common = sorted(set(a) & set(b), key=str)
+        common = sorted((k for k in set(a) & set(b) if math.isfinite(a[k]["pdms"] + b[k]["pdms"])), key=str)
         diff = paired_difference([a[k]["pdms"] for k in common], [b[k]["pdms"] for k in common],
                                  [a[k]["scenario_id"] for k in common])
         out.append({"claim": claim, "method": new.name, "reference": ref.name, **diff,
