@@ -43,8 +43,8 @@ study: setup
 	@echo "Report: data/report/report.md (tables, Table III Truck-PDMS, figures and the paper-vs-this-run claims); make results writes docs/results.md from it."
 	@echo "MLflow UI: $(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath .)/mlflow.db --host 127.0.0.1"
 
-results: $(STAMP)  # docs/results.md from data/report/ (refused when the report is out of date)
-	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.results
+results: $(STAMP)  # docs/results.md and every picture the docs show, from the run (refused when out of date)
+	env PATH="$(abspath $(BIN)):$$PATH" $(BIN)/python -m pipeline.results --pictures
 
 # pytest-xdist workers; which tests share a worker, and in what order, is in tests/conftest.py
 TEST_WORKERS ?= 2

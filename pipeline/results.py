@@ -1,11 +1,16 @@
 """docs/results.md from a run: the report stage's data/report/, never numbers typed by hand.
 
-  python -m pipeline.results [--root DIR] [--out docs/results.md]     (`make results`)
+  python -m pipeline.results [--root DIR] [--out docs/results.md] [--pictures]     (`make results`)
 
 Copies data/report/report.md under a header naming the git commit, the profile and the params hash the
 report was made at (data/report/provenance.json, written by the report stage), and the report's
 figures to docs/results/ (the links are rewritten to them). Refuses, naming the command to run, when
 there is no report or when `dvc status` finds the report out of date with the code, data or params.
+
+`--pictures` also refreshes every other picture the docs show, from the same run: the world validation
+(docs/world_validation.{json,png}), a log preview per test family (docs/preview_<family>.png) and the
+MLflow run comparison (docs/mlflow_compare.png, `python -m pipeline.screenshot`; it needs Chromium and
+the `screenshot` extra, and says so when they are missing).
 """
 
 from __future__ import annotations
@@ -66,17 +71,50 @@ def write_results(root: str | Path = ".", out: Path = OUT) -> Path:
     return path
 
 
+PREVIEW_FAMILIES = ("construction", "accident")
+
+
+def write_pictures(root: str | Path = ".", docs: Path = Path("docs")) -> list[Path]:
+    """The docs' pictures of the run at `root` (see the module docstring); returns what was written."""
+    from truckvla.world.preview import preview_png
+
+    root, written = Path(root), []
+    for name in ("world_validation.json", "world_validation.png"):
+        source = root / paths.SYNTH / name
+        if not source.is_file():
+            raise ResultsError(f"{source} not found: run the study first (make study, or dvc repro)")
+        written.append(Path(shutil.copyfile(source, root / docs / name)))
+    for family in PREVIEW_FAMILIES:
+        logs = sorted((root / paths.SYNTH / "test").glob(f"shard-*/test-{family}-*.mcap"))
+        if not logs:
+            raise ResultsError(f"no {family} test log under {root / paths.SYNTH / 'test'}: run the study "
+                               "first")
+        written.append(preview_png(logs[0], root / docs / f"preview_{family}.png"))
+    from pipeline.screenshot import main as screenshot
+
+    out = root / docs / "mlflow_compare.png"
+    try:
+        screenshot(["--root", str(root), "-o", str(out)])
+    except SystemExit as e:  # the screenshot's own refusal (no Chromium, no websockets) names the fix
+        raise ResultsError(f"{out} was not refreshed: {e}") from None
+    return [*written, out]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipeline.results", description=__doc__.split("\n")[0])
     parser.add_argument("--root", default=".", help="the repository (default: the current directory)")
     parser.add_argument("--out", default=str(OUT), help=f"the page to write, relative to the root ({OUT})")
+    parser.add_argument("--pictures", action="store_true",
+                        help="also refresh every other picture the docs show")
     args = parser.parse_args(argv)
     try:
-        path = write_results(args.root, Path(args.out))
+        written = [write_results(args.root, Path(args.out))]
+        if args.pictures:
+            written += write_pictures(args.root)
     except ResultsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"wrote {path}")
+    print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 

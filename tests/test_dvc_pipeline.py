@@ -4,6 +4,7 @@ params tracked per section, and `make results`."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -149,3 +150,24 @@ def test_make_results_writes_docs_results_md_from_the_report_and_refuses_a_stale
                             text=True, env=env)
     assert failed.returncode == 1
     assert "data/report is out of date (report changed, `dvc status`): run the study first" in failed.stderr
+
+
+@pytest.mark.skipif(shutil.which("chromium") is not None, reason="with Chromium the screenshot is taken "
+                    "(tests/test_mlflow_compare.py checks it)")
+def test_make_results_refreshes_every_picture_the_docs_show(smoke_study, tmp_path):
+    """`make results` (pipeline.results --pictures) rewrites the world validation and the previews from the
+    run, and says it could not refresh the MLflow screenshot where there is no Chromium."""
+    import cv2
+
+    copy = smoke_study.copy(tmp_path / "repo")
+    for name in ("world_validation.png", "preview_construction.png", "preview_accident.png"):
+        (copy / "docs" / name).write_bytes(b"stale")
+    done = subprocess.run([sys.executable, "-m", "pipeline.results", "--pictures"], cwd=copy,
+                          capture_output=True, text=True)
+    assert done.returncode == 1 and "docs/mlflow_compare.png was not refreshed" in done.stderr, done.stderr
+    assert "apt-get install" in done.stderr  # the screenshot's own refusal names the fix
+    for name in ("world_validation.json", "world_validation.png"):
+        assert (copy / "docs" / name).read_bytes() == (copy / "data/raw/synth" / name).read_bytes()
+    for family in ("construction", "accident"):
+        image = cv2.imread(str(copy / f"docs/preview_{family}.png"))
+        assert image is not None and image.shape[0] > 100 and image.shape[1] > 100, family
