@@ -17,7 +17,9 @@ SceneUpdate on /scene/objects): truckvla.scoring.scene. A log with neither map n
 or tracks do not align with its poses, is listed under "unscorable" with the reason; its windows are
 not scored. A log that lacks one of them is scored on what it has and listed under "incomplete" with
 what is not scored (e.g. "no map: DAC not scored"); its Truck-PDMS is not given. A plan with non-finite
-waypoints is listed under "unscorable_plans".
+waypoints is listed under "unscorable_plans", a window whose trailer articulation is not known yet (a
+fleet's log: estimated from the poses, settled after a few trailer lengths of driving) under
+"unscorable_windows".
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ def main() -> None:
                              "re-run ingest (dvc repro ingest)")
         by_log[files[name]].append(r)
 
-    rows, unscorable, incomplete, bad_plans, figure = [], [], [], [], []
+    rows, unscorable, incomplete, bad_plans, bad_windows, figure = [], [], [], [], [], []
     for path, log_windows in tqdm(sorted(by_log.items()), desc="score", unit="log"):
         try:
             loaded = load_log(path, topics, table, map_source=p.score.map, tracks=p.score.tracks)
@@ -88,6 +90,12 @@ def main() -> None:
             incomplete.append({"file": path, "scenario_id": log_windows[0]["scenario_id"],
                                "windows": len(log_windows), "missing": list(loaded.scene.missing)})
         for r in sorted(log_windows, key=lambda r: r["t0"]):
+            if r["t0"] < loaded.scene.logged.articulation_from_t:
+                bad_windows.append({"window_id": r["window_id"], "scenario_id": r["scenario_id"],
+                                    "reason": "the trailer's articulation is estimated from the logged poses "
+                                              f"and settles {loaded.scene.logged.articulation_from_t:.1f} s "
+                                              "into the log (truckvla.scoring.tracks)"})
+                continue
             j = eval_index.get(r["window_id"])
             window_plans = {} if j is None else {key: v[j] for key, v in plans.items()}
             for key in [k for k, plan in window_plans.items() if not np.isfinite(plan).all()]:
@@ -110,6 +118,7 @@ def main() -> None:
     draw_footprints(figure, OUT / "footprints.png", p.score.figure_windows)
     payload = summarize(rows, unscorable, seeds, seeds_note, len(windows), wall)
     payload["incomplete"] = incomplete
+    payload["unscorable_windows"] = bad_windows
     payload["unscorable_plans"] = bad_plans
     write_json(OUT / "metrics.json", payload)
     n_scored = payload["protocol"]["windows_scored"]

@@ -1,5 +1,6 @@
 """A fleet's drive as its own tools write it: a ROS 2 bag written with `rosbags` (cameras, the ego pose
-on /tf, tracked objects as vision_msgs/msg/Detection3DArray on /perception/tracks) and a Lanelet2 map
+on /tf, tracked objects on /perception/tracks as vision_msgs/msg/Detection3DArray or Autoware's
+autoware_perception_msgs/msg/TrackedObjects) and a Lanelet2 map
 of its road written with `lanelet2`'s own writer (UTM projector at the map's origin), never the
 project's writers. The road is straight; the ego truck holds lane 0's centre at constant speed.
 """
@@ -34,6 +35,24 @@ VISION_MSGS = {  # vision_msgs 4.x (ROS 2 Humble), not in rosbags' stores: regis
                                    "vision_msgs/BoundingBox3D bbox\nstring id",
     "vision_msgs/msg/Detection3DArray": "std_msgs/Header header\nvision_msgs/Detection3D[] detections",
 }
+AUTOWARE_MSGS = {  # autoware_perception_msgs (Autoware), registered from their text
+    "autoware_perception_msgs/msg/ObjectClassification": "uint8 UNKNOWN=0\nuint8 CAR=1\nuint8 TRUCK=2\n"
+        "uint8 BUS=3\nuint8 TRAILER=4\nuint8 MOTORCYCLE=5\nuint8 BICYCLE=6\nuint8 PEDESTRIAN=7\n"
+        "uint8 label\nfloat32 probability",
+    "autoware_perception_msgs/msg/Shape": "uint8 BOUNDING_BOX=0\nuint8 CYLINDER=1\nuint8 POLYGON=2\n"
+        "uint8 type\ngeometry_msgs/Polygon footprint\ngeometry_msgs/Vector3 dimensions",
+    "autoware_perception_msgs/msg/TrackedObjectKinematics": "uint8 UNAVAILABLE=0\nuint8 SIGN_UNKNOWN=1\n"
+        "uint8 AVAILABLE=2\ngeometry_msgs/PoseWithCovariance pose_with_covariance\n"
+        "geometry_msgs/TwistWithCovariance twist_with_covariance\n"
+        "geometry_msgs/AccelWithCovariance acceleration_with_covariance\nuint8 orientation_availability\n"
+        "bool is_stationary",
+    "autoware_perception_msgs/msg/TrackedObject": "unique_identifier_msgs/UUID object_id\n"
+        "float32 existence_probability\nautoware_perception_msgs/ObjectClassification[] classification\n"
+        "autoware_perception_msgs/TrackedObjectKinematics kinematics\nautoware_perception_msgs/Shape shape",
+    "autoware_perception_msgs/msg/TrackedObjects": "std_msgs/Header header\n"
+        "autoware_perception_msgs/TrackedObject[] objects",
+}
+AUTOWARE_LABELS = {"car": 1, "truck": 2}  # ObjectClassification; a cone has no class (UNKNOWN)
 
 
 @dataclass
@@ -75,6 +94,7 @@ class FleetDrive:
         *(Agent(f"c{k}", "cone", (0.36, 0.36, 0.7), 200.0 + 10 * k, -0.8) for k in range(6)),  # shoulder
     ])
     tracks_frame: str = "map"
+    tracks_kind: str = "detection3d"  # or "tracked_objects"
 
     @property
     def n(self) -> int:
@@ -89,7 +109,7 @@ class FleetDrive:
 def _typestore():
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = {}
-    for name, text in VISION_MSGS.items():
+    for name, text in {**VISION_MSGS, **AUTOWARE_MSGS}.items():
         types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
@@ -117,7 +137,9 @@ def write_bag(path: Path, drive: FleetDrive) -> Path:
         cams = {c: writer.add_connection(ROS2_CAMERAS[c], "sensor_msgs/msg/CompressedImage", typestore=store)
                 for c in CAMERAS}
         tf = writer.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=store)
-        tracks = writer.add_connection(TRACKS, "vision_msgs/msg/Detection3DArray", typestore=store)
+        tracks_type = {"detection3d": "vision_msgs/msg/Detection3DArray",
+                       "tracked_objects": "autoware_perception_msgs/msg/TrackedObjects"}[drive.tracks_kind]
+        tracks = writer.add_connection(TRACKS, tracks_type, typestore=store)
         t = np.arange(drive.n) * 0.1
         ego = drive.ego(t)
         for k in range(drive.n):
@@ -134,8 +156,8 @@ def write_bag(path: Path, drive: FleetDrive) -> Path:
                     rotation=pose(0, 0, yaw).orientation))
             msg = T["tf2_msgs/msg/TFMessage"](transforms=[transform])
             writer.write(tf, ns, store.serialize_cdr(msg, msg.__msgtype__))
-            detections = []
-            for a in drive.agents:
+            detections, objects = [], []
+            for n, a in enumerate(drive.agents):
                 (ax, ay), = drive.road.world([a.s0 + a.speed * t[k]], [a.d])
                 bbox = T["vision_msgs/msg/BoundingBox3D"](
                     center=pose(ax, ay, drive.road.heading, a.size[2] / 2),
@@ -145,10 +167,37 @@ def write_bag(path: Path, drive: FleetDrive) -> Path:
                     pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=bbox.center, covariance=np.zeros(36)))
                 detections.append(T["vision_msgs/msg/Detection3D"](
                     header=header(ns, drive.tracks_frame), results=[hyp], bbox=bbox, id=a.id))
-            msg = T["vision_msgs/msg/Detection3DArray"](header=header(ns, drive.tracks_frame),
-                                                        detections=detections)
+                objects.append(_tracked_object(T, n, a, bbox))
+            if drive.tracks_kind == "detection3d":
+                msg = T["vision_msgs/msg/Detection3DArray"](header=header(ns, drive.tracks_frame),
+                                                            detections=detections)
+            else:
+                msg = T["autoware_perception_msgs/msg/TrackedObjects"](header=header(ns, drive.tracks_frame),
+                                                                       objects=objects)
             writer.write(tracks, ns, store.serialize_cdr(msg, msg.__msgtype__))
     return next(Path(path).glob("*.mcap"))
+
+
+def _tracked_object(T, n: int, a: Agent, bbox):
+    cov = T["geometry_msgs/msg/PoseWithCovariance"](pose=bbox.center, covariance=np.zeros(36))
+    zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    twist = T["geometry_msgs/msg/TwistWithCovariance"](
+        twist=T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=a.speed, y=0.0, z=0.0),
+                                          angular=zero), covariance=np.zeros(36))
+    accel = T["geometry_msgs/msg/AccelWithCovariance"](
+        accel=T["geometry_msgs/msg/Accel"](linear=zero, angular=zero), covariance=np.zeros(36))
+    kinematics = T["autoware_perception_msgs/msg/TrackedObjectKinematics"](
+        pose_with_covariance=cov, twist_with_covariance=twist, acceleration_with_covariance=accel,
+        orientation_availability=2, is_stationary=a.speed == 0.0)
+    label = T["autoware_perception_msgs/msg/ObjectClassification"](label=AUTOWARE_LABELS.get(a.cls, 0),
+                                                                   probability=0.9)
+    footprint = T["geometry_msgs/msg/Polygon"](points=[])
+    shape = T["autoware_perception_msgs/msg/Shape"](type=0, footprint=footprint, dimensions=bbox.size)
+    uuid = np.zeros(16, dtype=np.uint8)
+    uuid[:2] = (n + 1, 0xA5)
+    return T["autoware_perception_msgs/msg/TrackedObject"](
+        object_id=T["unique_identifier_msgs/msg/UUID"](uuid=uuid), existence_probability=0.9,
+        classification=[label], kinematics=kinematics, shape=shape)
 
 
 def write_map(path: Path, road: Road, shift_m: float = 0.0, segment_m: float = 50.0) -> Path:

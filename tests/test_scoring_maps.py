@@ -123,6 +123,32 @@ def test_a_map_shifted_2_m_laterally_is_rejected_or_fails_dac_as_its_offset_dict
         load_log(bag, TOPIC_MAP, table, tracks=DETECTIONS)
 
 
+def test_autowares_tracked_objects_score_as_the_same_drives_detections(fleet):
+    """The same drives with the tracks as autoware_perception_msgs TrackedObjects (no cone class in
+    Autoware: the cones become unknown agents beside the road): every sub-score as with Detection3D, for
+    the logged drive and for the one with an agent moved onto the ego's path."""
+    root, _ = fleet
+    autoware = TracksSpec(TRACKS, "tracked_objects")
+    for name, moved in (("plain", False), ("moved", True)):
+        scores = {}
+        for kind, spec in (("detection3d", DETECTIONS), ("tracked_objects", autoware)):
+            drive = FleetDrive(tracks_kind=kind)
+            if moved:
+                drive.agents[0] = dataclasses.replace(drive.agents[0], s0=200.0, d=1.75, speed=0.0)
+            bag, table = _fleet_log(root / f"aw-{name}-{kind}", "drive_0412", drive)
+            loaded = load_log(bag, TOPIC_MAP, table, tracks=spec)
+            rows = make_windows(loaded.log, P.ingest.window, "test", dict(TOPIC_MAP.cameras)).rows
+            scores[kind] = [score_window(loaded, r["t0"], np.reshape(r["history"], (-1, 3)),
+                                         np.reshape(r["future"], (-1, 3)), {}, P.score).scores[LOGGED]
+                            for r in rows]
+        assert len(scores["tracked_objects"]) == len(scores["detection3d"]) >= 5
+        for a, b in zip(scores["detection3d"], scores["tracked_objects"], strict=True):
+            for key in ("nc", "dac", "ttc", "ep", "comfort", "pdms"):
+                assert a[key] == b[key], (name, key, a[key], b[key])
+            assert math.isnan(b["device_clearance_m"])  # no device class on an Autoware topic
+        assert (0.0 in [s["nc"] for s in scores["tracked_objects"]]) == moved
+
+
 def test_tracks_in_another_frame_than_the_poses_are_rejected_naming_both(fleet):
     root, _ = fleet
     bag, table = _fleet_log(root / "frame", "drive_0412", FleetDrive(tracks_frame="base_link"))
@@ -263,6 +289,9 @@ def test_the_score_stage_scores_a_fleets_bags_on_their_maps_and_lists_what_each_
     (incomplete,) = metrics["incomplete"]
     assert incomplete["scenario_id"] == "drive_0413" and incomplete["missing"] == [NO_MAP]
     assert metrics["sanity"]["logged_nc_dac_rate"] == pytest.approx(0.5)  # drive_0413 has no DAC
+    # at 20 m/s the estimated articulation settles (37.5 m) after the first window's t0 (1.5 s)
+    early = sorted(w["window_id"] for w in metrics["unscorable_windows"])
+    assert early == ["drive_0412@1.5", "drive_0413@1.5"]
     scored = pq.read_table(tmp_path / "data/score/per_window.parquet").to_pylist()
     logged = [r for r in scored if r["method"] == LOGGED]
     assert {r["scenario_id"] for r in logged} == {"drive_0412", "drive_0413"}

@@ -465,14 +465,16 @@ class MapSpec:
 class TracksSpec:
     """The topic of the other agents and static objects (params `score.tracks`): kind scene_update is a
     foxglove.SceneUpdate of cubes (the world's /scene/objects), detection3d a vision_msgs/msg/
-    Detection3DArray (truckvla.scoring.tracks)."""
+    Detection3DArray, tracked_objects an autoware_perception_msgs/msg/TrackedObjects
+    (truckvla.scoring.tracks)."""
 
     topic: str
-    kind: Literal["scene_update", "detection3d"] = "scene_update"
+    kind: Literal["scene_update", "detection3d", "tracked_objects"] = "scene_update"
 
     def __post_init__(self):
-        if self.kind not in ("scene_update", "detection3d"):
-            raise ValueError(f"kind: expected scene_update or detection3d, got {self.kind!r}")
+        kinds = typing.get_args(typing.get_type_hints(TracksSpec)["kind"])
+        if self.kind not in kinds:
+            raise ValueError(f"kind: expected one of {list(kinds)}, got {self.kind!r}")
 
 
 @dataclass(frozen=True)

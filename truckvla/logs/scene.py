@@ -73,6 +73,7 @@ class LoggedScene:
     trailer_yaw: np.ndarray  # (E,) trailer yaw, unwrapped; NaN for a car
     static_kind: tuple[str, ...] | None = None  # class of each static box, where the tracks carry one
     ego_xy: np.ndarray | None = None  # (E, 2) centre of the ego's (tractor's) cube, where the scene has it
+    articulation_from_t: float = -np.inf  # before it the trailer yaw is an estimate still settling
 
     @property
     def articulated(self) -> bool:

@@ -1,19 +1,24 @@
 """Agents and static objects from a ROS 2 tracks topic, and the ego's articulation from its poses.
 
-A `vision_msgs/msg/Detection3DArray` topic (ROS 2 Humble's vision_msgs 4.x; params `score.tracks`,
-kind detection3d) gives, per message, one Detection3D per tracked object: `id` (the track id, the same
-object in every message), `bbox` (centre pose and size: length along the box's x, width, height) and
-`results[0].hypothesis.class_id`. Objects of a STATIC_CLASSES class become static boxes (their first
-observation; DEVICE classes are channelizing devices), every other id an agent track, whose velocity
-the scorer takes from its positions over time (truckvla.logs.scene.ActorTrack). The messages must be
-in the frame the ego poses are in (PoseSpec.world_frame): tracks in another frame (e.g. base_link, a
-sensor frame) are rejected with both frames named, never transformed by a guess.
+Two message types (params `score.tracks.kind`), each giving per message one entry per tracked object:
+- detection3d, `vision_msgs/msg/Detection3DArray` (ROS 2 Humble's vision_msgs 4.x): a Detection3D's
+  `id` is the track, `bbox` its centre pose and size (length along the box's x, width, height),
+  `results[0].hypothesis.class_id` its class;
+- tracked_objects, `autoware_perception_msgs/msg/TrackedObjects` (Autoware): a TrackedObject's
+  `object_id.uuid` is the track, `kinematics.pose_with_covariance.pose` its pose, `shape.dimensions`
+  its size, the most probable `classification` label its class (AUTOWARE_LABELS).
+Objects of a STATIC_CLASSES class become static boxes (their first observation; the scorer takes
+cone, drum and flare as channelizing devices), every other track an agent, whose velocity the scorer
+takes from its positions over time (truckvla.logs.scene.ActorTrack). The messages must be in the
+frame the ego poses are in (PoseSpec.world_frame): tracks in another frame (e.g. base_link, a sensor
+frame) are rejected with both frames named, never transformed by a guess.
 
 The ego's trailer is not on a fleet's tracks topic; its yaw is estimated by running the world's
 kinematic semitrailer (truckvla.world.vehicles.trailer_yaw_rate) along the logged tractor poses from
 the log's start, the trailer taken as aligned there. The estimate forgets its start within a few
-trailer wheelbases of travel (the articulation's error decays as exp(-s / L2)), so the first
-ARTICULATION_SETTLE_M of a log are too early for a window.
+trailer wheelbases of travel (the articulation's error decays as exp(-s / L2)), so a window whose t0
+comes before the ego has travelled ARTICULATION_SETTLE_M (3 L2: 5 % of the start's misalignment left)
+is not scored (LoggedScene.articulation_from_t; the score stage lists it).
 """
 
 from __future__ import annotations
@@ -30,7 +35,10 @@ from truckvla.logs.scene import ActorTrack, LoggedScene, SceneMissing
 from truckvla.world.types import TruckGeometry
 from truckvla.world.vehicles import trailer_yaw_rate
 
-DETECTION3D_ARRAY = "vision_msgs/msg/Detection3DArray"
+SCHEMAS = {"detection3d": "vision_msgs/msg/Detection3DArray",
+           "tracked_objects": "autoware_perception_msgs/msg/TrackedObjects"}
+# autoware_perception_msgs/msg/ObjectClassification labels (Autoware has no class for a cone)
+AUTOWARE_LABELS = ("unknown", "car", "truck", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
 STATIC_CLASSES = ("cone", "traffic_cone", "barrel", "drum", "flare", "barrier", "sign", "arrow_board")
 ARTICULATION_SETTLE_M = 3 * TruckGeometry().trailer_wheelbase
 _TRUCK = TruckGeometry()
@@ -59,9 +67,16 @@ def estimate_trailer_yaw(t: np.ndarray, pose: np.ndarray, geom: TruckGeometry = 
     return out
 
 
+def settled_t(t: np.ndarray, pose: np.ndarray) -> float:
+    """The first time the ego has travelled ARTICULATION_SETTLE_M (inf if it never does)."""
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pose[:, :2], axis=0).T))])
+    k = int(np.searchsorted(travelled, ARTICULATION_SETTLE_M))
+    return float(t[k]) if k < len(t) else np.inf
+
+
 def read_detections(log: RawLog, spec: TracksSpec, world_frame: str,
                     time_source: str = "header") -> LoggedScene:
-    """The LoggedScene of a log whose objects are on a Detection3DArray topic (module docstring)."""
+    """The LoggedScene of a log whose objects are on a ROS 2 tracks topic (module docstring)."""
     path = Path(log.path)
     rows, frames = [], set()
     with open(path, "rb") as f:
@@ -74,20 +89,18 @@ def read_detections(log: RawLog, spec: TracksSpec, world_frame: str,
             raise SceneMissing(path, f"no tracks topic {spec.topic} (score.tracks.topic; topics: "
                                      f"{sorted(channels)}): NC and TTC need the other agents")
         schema = schemas.get(channel.schema_id)
-        if schema is None or schema.name != DETECTION3D_ARRAY:
+        want = SCHEMAS[spec.kind]
+        if schema is None or schema.name != want:
             raise SceneMissing(path, f"tracks topic {spec.topic} has schema "
-                                     f"{getattr(schema, 'name', None)!r}, not {DETECTION3D_ARRAY} "
-                                     "(score.tracks.kind detection3d)")
+                                     f"{getattr(schema, 'name', None)!r}, not {want} "
+                                     f"(score.tracks.kind {spec.kind})")
+        objects = _detections if spec.kind == "detection3d" else _tracked_objects
         for _, _, message, msg in reader.iter_decoded_messages(topics=[spec.topic]):
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             ns = stamp if time_source == "header" and stamp else message.log_time
             frames.add(msg.header.frame_id)
             t = (ns - log.t0_ns) / 1e9
-            for det in msg.detections:
-                o, c, s = det.bbox.center.orientation, det.bbox.center.position, det.bbox.size
-                yaw = float(np.arctan2(2 * (o.w * o.z + o.x * o.y), 1 - 2 * (o.y * o.y + o.z * o.z)))
-                cls = det.results[0].hypothesis.class_id if det.results else ""
-                rows.append((t, det.id, cls, (c.x, c.y, yaw, s.x, s.y, s.z)))
+            rows += [(t, *obj) for obj in objects(msg)]
     if frames - {world_frame}:
         raise SceneMissing(path, f"tracks topic {spec.topic} is in frame(s) {sorted(frames)}, the ego "
                                  f"poses in {world_frame!r} (ingest.topics.pose.world_frame): the agents "
@@ -122,7 +135,31 @@ def read_detections(log: RawLog, spec: TracksSpec, world_frame: str,
         ego_yaw=np.unwrap(log.pose[:, 2]),
         trailer_yaw=trailer,
         static_kind=tuple(kinds[k] for k in sorted(statics)),
+        articulation_from_t=settled_t(log.pose_t, log.pose),
     )
+
+
+def _yaw(o) -> float:
+    return float(np.arctan2(2 * (o.w * o.z + o.x * o.y), 1 - 2 * (o.y * o.y + o.z * o.z)))
+
+
+def _detections(msg):
+    """(track id, class, (x, y, yaw, length, width, height)) of a Detection3DArray's objects."""
+    for det in msg.detections:
+        p, s = det.bbox.center, det.bbox.size
+        cls = det.results[0].hypothesis.class_id if det.results else ""
+        yield det.id, cls, (p.position.x, p.position.y, _yaw(p.orientation), s.x, s.y, s.z)
+
+
+def _tracked_objects(msg):
+    """The same of an autoware TrackedObjects' objects."""
+    for obj in msg.objects:
+        p, s = obj.kinematics.pose_with_covariance.pose, obj.shape.dimensions
+        best = max(obj.classification, key=lambda c: c.probability, default=None)
+        label = best.label if best is not None else 0
+        cls = AUTOWARE_LABELS[label] if label < len(AUTOWARE_LABELS) else "unknown"
+        yield bytes(obj.object_id.uuid).hex(), cls, (p.position.x, p.position.y, _yaw(p.orientation),
+                                                     s.x, s.y, s.z)
 
 
 def ego_scene(log: RawLog) -> LoggedScene:
@@ -130,7 +167,8 @@ def ego_scene(log: RawLog) -> LoggedScene:
     trailer = estimate_trailer_yaw(log.pose_t, log.pose) if log.metadata.get("vehicle") == "truck" \
         else np.full(len(log.pose_t), np.nan)
     return LoggedScene(str(log.path), dict(log.metadata), np.zeros((0, 5)), np.zeros(0), (), (),
-                       log.pose_t.copy(), np.unwrap(log.pose[:, 2]), trailer, static_kind=())
+                       log.pose_t.copy(), np.unwrap(log.pose[:, 2]), trailer, static_kind=(),
+                       articulation_from_t=settled_t(log.pose_t, log.pose))
 
 
 def check_scene_frame(logged: LoggedScene, log: RawLog, geom: TruckGeometry = _TRUCK) -> float:

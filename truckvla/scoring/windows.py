@@ -46,7 +46,7 @@ def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTabl
             road = road_map(load_map(map_source), map_source.path)
         except MapError as e:
             raise SceneMissing(log.path, f"map {e.path}: {e.reason}") from None
-    if tracks is not None and tracks.kind == "detection3d":
+    if tracks is not None and tracks.kind != "scene_update":
         logged = read_detections(log, tracks, topic_map.pose.world_frame, topic_map.time_source)
         has_agents = True
     elif len(log.scene):
