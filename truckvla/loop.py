@@ -31,7 +31,6 @@ class NonFiniteLossError(RuntimeError):
         )
 
 
-
 def make_optimizer(parameters: Iterable[Tensor], cfg: LoopConfig) -> torch.optim.AdamW:
     """AdamW with weight decay on matrices only (cfg.lr, cfg.weight_decay); fused where torch has it."""
     parameters = list(parameters)
@@ -42,7 +41,6 @@ def make_optimizer(parameters: Iterable[Tensor], cfg: LoopConfig) -> torch.optim
         return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8, fused=True)
     except (RuntimeError, TypeError, ValueError):
         return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
-
 
 
 def lr_factor(step: int, cfg: LoopConfig) -> float:
