@@ -112,6 +112,11 @@ def score_markdown(score: dict, table: str) -> str:
         if unscorable
         else ""
     )
+    incomplete = score.get("incomplete", [])  # logs lacking a map or tracks (older metrics have none)
+    if incomplete:
+        skipped += ("Scored in part, without Truck-PDMS: "
+                    + "; ".join(f"{u['file']} ({u['windows']} windows): {', '.join(u['missing'])}"
+                                for u in incomplete) + ".\n")
     return f"""## Table III: Truck-PDMS (non-reactive, tractor and trailer footprints)
 
 {proto["definition"]}. {proto["windows_scored"]} test windows; mean over windows, ± sample std over the
