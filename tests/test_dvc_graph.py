@@ -266,3 +266,15 @@ def test_bench_and_experiments_import_no_private_name():
             private = [n for n in [*module.split("."), *names] if n.startswith("_") and n != "__future__"]
             assert not private, (f"{path.relative_to(REPO)} imports the private {private} from {module}: "
                                  "make it public where it is defined, or do without it")
+
+
+INFERENCE = ("truckvla.evaluation", "truckvla.policy", "truckvla.closed_loop", "truckvla.serving")
+TRAINING = ("truckvla/training.py", "truckvla/steer_training.py", "truckvla/loop.py")
+
+
+@pytest.mark.parametrize("module", INFERENCE)
+def test_inference_code_imports_no_training_code(module):
+    """Rolling a model out (eval, the served policy, the closed loop) needs contexts and seeded noise
+    (truckvla.contexts, truckvla.seeds), never the training loops or their kit."""
+    files = {p.relative_to(REPO).as_posix() for p in closure(module)}
+    assert not files & set(TRAINING), f"{module} imports {sorted(files & set(TRAINING))}"
