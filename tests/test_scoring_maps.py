@@ -15,6 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import shapely
 import torch
 import yaml
 from foreign_scenes import TOPICS, TRACKS, FleetDrive, table_row, write_bag, write_map, write_table
@@ -36,6 +37,7 @@ from truckvla.scoring.windows import LOGGED, load_log, score_window
 from truckvla.world.cameras import CameraRig, render_drive_jpeg
 from truckvla.world.lanelet_map import WORLD_ORIGIN, write_scenario_map
 from truckvla.world.mcap_writer import write_drive_mcap
+from truckvla.world.road import to_road
 from truckvla.world.scenarios import make_scenario, scenario_specs
 from truckvla.world.simulate import simulate
 
@@ -298,3 +300,31 @@ def test_the_score_stage_scores_a_fleets_bags_on_their_maps_and_lists_what_each_
     assert all(r["nc"] == 1.0 and r["dac"] == 1.0 for r in logged if r["scenario_id"] == "drive_0412")
     assert all(math.isnan(r["pdms"]) for r in scored if r["scenario_id"] == "drive_0413")
     assert metrics["methods"][LOGGED]["all"]["pdms"]["mean"] > 0.9  # over drive_0412's windows
+
+
+def test_the_worlds_map_is_the_travelled_way_its_lanes_and_its_road_as_the_spec_draws_them(world_logs):
+    """Against the spec's road directly (the scorer's earlier route): the travelled way as one band
+    d in [shift, n w + shift], the lane of a point floor((d - shift) / w), progress the reference
+    line's arc length."""
+    rng = np.random.default_rng(0)
+    for path in world_logs:
+        scene = load_log(path).scene
+        road, shift = scene.scenario.road, scene.scenario.shift
+        s_lo, s_hi = (float(v) for v in to_road(road, *scene.road.right_bounds[0].coords.xy)[0][[0, -1]])
+        s = np.arange(s_lo, s_hi, 0.5)
+        sh = np.interp(s, road.s, shift)
+        x0, y0, _ = road.to_world(s, sh)
+        x1, y1, _ = road.to_world(s, road.n_lanes * road.lane_width + sh)
+        band = shapely.Polygon(np.concatenate([np.stack([x0, y0], 1), np.stack([x1, y1], 1)[::-1]]))
+        assert shapely.symmetric_difference(band, scene.lanes).area < 1e-3 * band.area
+        ps = rng.uniform(s_lo + 10, s_hi - 10, 2000)
+        pd = rng.uniform(-2.0, road.n_lanes * road.lane_width + 2.0, 2000) + np.interp(ps, road.s, shift)
+        px, py, _ = road.to_world(ps, pd)
+        want = np.floor((pd - np.interp(ps, road.s, shift)) / road.lane_width).astype(int)
+        want[(want < 0) | (want >= road.n_lanes)] = -1
+        got = scene.lane_index(px, py)
+        clear = np.abs((pd - np.interp(ps, road.s, shift)) / road.lane_width
+                       - np.round((pd - np.interp(ps, road.s, shift)) / road.lane_width)) > 0.01
+        assert (got[clear] == want[clear]).all()
+        on_ref = np.stack(road.to_world(ps[:2], np.interp(ps[:2], road.s, shift))[:2], 1)
+        assert abs(np.diff(scene.progress(on_ref))[0] - np.diff(ps[:2])[0]) < 0.05
