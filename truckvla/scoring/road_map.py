@@ -62,6 +62,17 @@ class RoadMap:
             out[shapely.intersects_xy(lane, x, y)] = i
         return out
 
+    def around(self, xy: np.ndarray, margin_m: float) -> RoadMap:
+        """The lanes and closed regions within `margin_m` of the path `xy` (N, 2): a city's map has
+        thousands of lanes a drive never comes near, and every lane is tested for every footprint."""
+        near = shapely.buffer(shapely.LineString(np.asarray(xy, dtype=float)[:, :2]), margin_m)
+        keep = [i for i, lane in enumerate(self.lanes) if shapely.intersects(lane, near)]
+        if len(keep) == len(self.lanes):
+            return self
+        closed = tuple(c for c in self.closed if shapely.intersects(c, near))
+        return _assemble(self.source, [self.lanes[i] for i in keep], [self.rightmost[i] for i in keep],
+                         [self.right_bounds[i] for i in keep], closed)
+
     def reference(self, xy: np.ndarray) -> shapely.LineString:
         """The progress reference near the point `xy` (module docstring)."""
         candidates = [i for i, r in enumerate(self.rightmost) if r] or list(range(len(self.lanes)))
@@ -109,11 +120,15 @@ def road_map(llmap, source: str) -> RoadMap:
         ring = _joined([_xy(ls) for ls in area.outerBound])
         if len(ring) >= 3:
             closed.append(shapely.make_valid(shapely.Polygon(ring)))
-    travelled = shapely.union_all(lanes)
+    return _assemble(str(source), lanes, rightmost, right_bounds, tuple(closed))
+
+
+def _assemble(source: str, lanes, rightmost, right_bounds, closed) -> RoadMap:
+    travelled = shapely.union_all(lanes) if lanes else shapely.GeometryCollection()
     drivable = travelled.difference(shapely.union_all(closed)) if closed else travelled
     for g in (*lanes, travelled, drivable):
         shapely.prepare(g)
-    return RoadMap(str(source), tuple(lanes), tuple(rightmost), tuple(right_bounds), tuple(closed),
+    return RoadMap(source, tuple(lanes), tuple(rightmost), tuple(right_bounds), tuple(closed),
                    travelled, drivable)
 
 

@@ -36,7 +36,8 @@ from truckvla.world.types import ScenarioSpec
 DEVICE_KINDS = ("cone", "barrel", "drum", "flare")  # channelizing devices (the world's drum is its "barrel")
 MATCH_TOLERANCE_M = 0.01  # logged vs rebuilt static positions (both are doubles of the same numbers)
 ROAD_TOLERANCE_M = 0.05  # logged reference line vs the rebuilt road (10 m polyline vs the 0.5 m samples)
-MARGIN_BEHIND_M, MARGIN_AHEAD_M = 80.0, 320.0  # the world's map is built this far around the logged drive
+# the world's map is built this far around the logged drive; a named map is cut to MARGIN_AHEAD_M of it
+MARGIN_BEHIND_M, MARGIN_AHEAD_M = 80.0, 320.0
 NO_MAP = "no map: DAC not scored, nor NC where a side contact needs the lane rule (Truck-PDMS not given)"
 NO_TRACKS = "no tracks: NC and TTC not scored (Truck-PDMS not given)"
 NO_KINDS = "the statics carry no class: device clearance and strikes not scored"
@@ -112,6 +113,7 @@ def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray, road: RoadMap | None 
     missing = [] if has_agents else [NO_TRACKS]
     scn = None
     if road is not None:
+        road = road.around(ego_xy, MARGIN_AHEAD_M)
         try:
             check_alignment(road, ego_xy, logged.path)
         except MapError as e:

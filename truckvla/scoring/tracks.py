@@ -78,6 +78,17 @@ def read_detections(log: RawLog, spec: TracksSpec, world_frame: str,
                     time_source: str = "header") -> LoggedScene:
     """The LoggedScene of a log whose objects are on a ROS 2 tracks topic (module docstring)."""
     path = Path(log.path)
+    try:
+        rows, frames = _read_rows(path, spec, log.t0_ns, time_source)
+    except SceneMissing:
+        raise
+    except Exception as e:  # a damaged file or a message that does not decode
+        raise SceneMissing(path, f"tracks topic {spec.topic} cannot be read ({type(e).__name__}: {e}); "
+                                 "the file is damaged: repair it with `mcap recover`") from None
+    return _scene(log, spec, rows, frames, world_frame)
+
+
+def _read_rows(path: Path, spec: TracksSpec, t0_ns: int, time_source: str):
     rows, frames = [], set()
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -99,8 +110,13 @@ def read_detections(log: RawLog, spec: TracksSpec, world_frame: str,
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             ns = stamp if time_source == "header" and stamp else message.log_time
             frames.add(msg.header.frame_id)
-            t = (ns - log.t0_ns) / 1e9
+            t = (ns - t0_ns) / 1e9
             rows += [(t, *obj) for obj in objects(msg)]
+    return rows, frames
+
+
+def _scene(log: RawLog, spec: TracksSpec, rows: list, frames: set, world_frame: str) -> LoggedScene:
+    path = Path(log.path)
     if frames - {world_frame}:
         raise SceneMissing(path, f"tracks topic {spec.topic} is in frame(s) {sorted(frames)}, the ego "
                                  f"poses in {world_frame!r} (ingest.topics.pose.world_frame): the agents "
