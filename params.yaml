@@ -231,6 +231,8 @@ score:                   # Truck-PDMS of every evaluated rollout in its test sce
     brake_max: 7.0       # wide on purpose (dry-road tyre limit ~0.7 g): a plan asking more than a truck
     accel_max: 3.0       # should do fails comfort, the tracker does not hide it
   figure_windows: 3      # test windows in data/report/footprints.png
+  map: null             # your logs' Lanelet2 map: {path, origin: [lat, lon], projector: utm | local_cartesian} (docs/own_logs.md)
+  tracks: null           # your logs' tracks: {topic, kind: detection3d | tracked_objects | scene_update}; null = /scene/objects
 
 closed_loop:             # every method drives the test scenarios in the world, the traffic reacting (README)
   replan_hz: 2.0         # replanning ticks per second; the score stage's tracker follows each plan until the next
