@@ -450,6 +450,7 @@ stages:
     outs:
       - data/score/per_window.parquet
       - data/score/footprints.png
+      - data/score/maps            # the world's Lanelet2 map of each synthetic test log (docs/truck_pdms.md)
     metrics:
       - data/score/metrics.json
 

@@ -11,21 +11,23 @@ Writes data/score/:
                       "claims", "unscorable", "wall_s", ...} (DVC metrics; mean +- std over seeds)
   per_window.parquet  one row per (method, seed, window): sub-scores, measures, first violation, ADE
   footprints.png      the qualitative figure: simulated footprints of Base, SFT and FVS over the scene
+  maps/               the world's Lanelet2 map (<scenario_id>.osm) of each synthetic test log it scored
 The road comes from a Lanelet2 map (score.map, or a scenario-table row's map; else, for a synthetic log,
-the world's map of its scenario), the agents from the tracks topic (score.tracks; default the
-SceneUpdate on /scene/objects): truckvla.scoring.scene. A log with neither map nor tracks, or whose map
-or tracks do not align with its poses, is listed under "unscorable" with the reason; its windows are
-not scored. A log that lacks one of them is scored on what it has and listed under "incomplete" with
-what is not scored (e.g. "no map: DAC not scored"); its Truck-PDMS is not given. A plan with non-finite
-waypoints is listed under "unscorable_plans", a window whose trailer articulation is not known yet (a
-fleet's log: estimated from the poses, settled after a few trailer lengths of driving) under
-"unscorable_windows".
+the world's map of its scenario, written to maps/ and read back as a fleet's is), the agents from the
+tracks topic (score.tracks; default the SceneUpdate on /scene/objects): truckvla.scoring.scene. A log
+with neither map nor tracks, or whose map or tracks do not align with its poses, is listed under
+"unscorable" with the reason; its windows are not scored. A log that lacks one of them is scored on
+what it has and listed under "incomplete" with what is not scored (e.g. "no map: DAC not scored"); its
+Truck-PDMS is not given. A plan with non-finite waypoints is listed under "unscorable_plans", a window
+whose trailer articulation is not known yet (a fleet's log: estimated from the poses, settled after a
+few trailer lengths of driving) under "unscorable_windows".
 """
 
 from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -35,6 +37,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from stages.lib import paths
 from stages.lib.common import StageError, params, run, write_json
 from stages.lib.score import ADE, EVAL, FIGURE_METHODS, OUT, TEST_CORPUS, WINDOWS, read_plans, summarize
 from stages.lib.score_figure import draw_footprints
@@ -77,10 +80,13 @@ def main() -> None:
                              "re-run ingest (dvc repro ingest)")
         by_log[files[name]].append(r)
 
+    shutil.rmtree(paths.SCORE_MAPS, ignore_errors=True)  # maps of logs no longer scored must not linger
+    paths.SCORE_MAPS.mkdir(parents=True)  # a DVC out, so there even when no log is synthetic
     rows, unscorable, incomplete, bad_plans, bad_windows, figure = [], [], [], [], [], []
     for path, log_windows in tqdm(sorted(by_log.items()), desc="score", unit="log"):
         try:
-            loaded = load_log(path, topics, table, map_source=p.score.map, tracks=p.score.tracks)
+            loaded = load_log(path, topics, table, map_source=p.score.map, tracks=p.score.tracks,
+                              world_maps=paths.SCORE_MAPS)
         except (LogError, SceneMissing) as e:
             reason = e.reason if isinstance(e, SceneMissing) else str(e)
             unscorable.append({"file": path, "scenario_id": log_windows[0]["scenario_id"],

@@ -95,6 +95,9 @@ def test_the_score_stage_scores_every_rollout_and_lists_the_log_without_scene(wo
     synthetic = [r for r in rows if not r["scenario_id"].startswith("fleet")]
     (unscorable,) = metrics["unscorable"]
     assert unscorable["scenario_id"] == "fleet-0001" and "no scene ground truth" in unscorable["reason"]
+    # the synthetic logs were scored through the world's Lanelet2 maps, written with lanelet2's writer
+    maps = sorted(path.name for path in (root / "data/score/maps").glob("*.osm"))
+    assert maps == sorted({f"{r['scenario_id']}.osm" for r in synthetic})
     assert unscorable["windows"] == len(rows) - len(synthetic) > 0
     assert metrics["protocol"]["windows_scored"] == len(synthetic)
     assert metrics["protocol"]["seeds"] == list(SEEDS)

@@ -17,6 +17,7 @@ EVAL_METRICS = EVAL / "metrics.json"
 SWEEP = DATA / "sweep"  # one directory per sweep member
 SCORE = DATA / "score"
 SCORE_METRICS = SCORE / "metrics.json"
+SCORE_MAPS = SCORE / "maps"  # the world's Lanelet2 map of each synthetic test log's scenario
 CLOSED_LOOP = DATA / "closed_loop"
 REPORT = DATA / "report"
 RETRAIN = DATA / "retrain"  # logs the retraining flow accepted (data/retrain.dvc)

@@ -5,8 +5,9 @@ and static objects come from the log's tracks topic (truckvla.logs.scene: the wo
 SceneUpdate; truckvla.logs.tracks: vision_msgs Detection3DArray). The road (lanes, drivable area,
 closed regions, the progress reference) comes from a Lanelet2 map (truckvla.scoring.road_map):
 
-- a map named for the log (score.map, or the scenario table's map column): read with lanelet2 and
-  checked against the logged ego path (road_map.check_alignment) before it is used;
+- a map named for the log (score.map, or the scenario table's map column; the score stage names
+  the world's own .osm of a synthetic log's scenario, truckvla.scoring.windows.world_map): read
+  with lanelet2 and checked against the logged ego path (road_map.check_alignment) before it is used;
 - else, for a synthetic log, the embedded world's map of the scenario its metadata names (family,
   vehicle, world_seed, duration_s): the layout is a pure function of the spec
   (truckvla.world.scenarios.make_scenario), so it is rebuilt, checked against the log (the logged
@@ -122,6 +123,7 @@ def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray, road: RoadMap | None 
         if kinds is None and is_synthetic(logged):  # the world's SceneUpdate: the spec knows the kinds
             scn = _rebuild(logged)
             kinds = _match_statics(logged, scn)
+            _check_road(logged, scn)
     elif is_synthetic(logged):
         scn = _rebuild(logged)
         kinds = _match_statics(logged, scn)

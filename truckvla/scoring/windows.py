@@ -19,6 +19,9 @@ from truckvla.scoring.road_map import MapError, load_map, road_map
 from truckvla.scoring.scene import ScoringScene, scoring_scene
 from truckvla.scoring.tracker import Rollout, initial_state, local_to_world, track
 from truckvla.scoring.tracks import check_scene_frame, ego_scene, read_detections
+from truckvla.world.lanelet_map import WORLD_ORIGIN, write_scenario_map
+from truckvla.world.scenarios import make_scenario
+from truckvla.world.types import ScenarioSpec
 
 LOGGED = "logged"  # the key of the logged future among a window's plans
 
@@ -30,16 +33,20 @@ class LoadedLog:
 
 
 def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTable | None = None,
-             map_source: MapSpec | None = None, tracks: TracksSpec | None = None) -> LoadedLog:
+             map_source: MapSpec | None = None, tracks: TracksSpec | None = None,
+             world_maps: Path | None = None) -> LoadedLog:
     """The log and its scoring scene; LogError (unreadable) or SceneMissing (no usable scene).
 
     map_source: the log's Lanelet2 map (None: the scenario table row's `map`/`map_origin`, else the
-    world's map for a synthetic log, else none). tracks: the agents' topic (None: the SceneUpdate on
-    topic_map.scene)."""
+    world's map for a synthetic log, else none). world_maps: a directory the world writes a synthetic
+    log's map into (<scenario_id>.osm), read back like a fleet's (None: the world's map in memory).
+    tracks: the agents' topic (None: the SceneUpdate on topic_map.scene)."""
     if tracks is not None and tracks.kind == "scene_update":
         topic_map = replace(topic_map, scene=tracks.topic)
     log = read_log(path, topic_map, read_scene=True, scenarios=scenarios)
     map_source = map_source or table_map(log, scenarios)
+    if map_source is None and world_maps is not None and log.metadata.get("world_seed"):
+        map_source = world_map(log, Path(world_maps))
     road = None
     if map_source is not None:
         try:
@@ -57,6 +64,22 @@ def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTabl
     else:
         logged, has_agents = read_scene(log), True  # raises: no scene ground truth
     return LoadedLog(log, scoring_scene(logged, log.pose[:, :2], road, has_agents))
+
+
+def world_map(log: RawLog, directory: Path) -> MapSpec:
+    """The Lanelet2 map of a synthetic log's scenario, written by the world into `directory`."""
+    meta = log.metadata
+    try:
+        spec = ScenarioSpec(meta["scenario_id"], meta["family"], meta["vehicle"], int(meta["world_seed"]),
+                            float(meta["duration_s"]))
+        scn = make_scenario(spec)
+    except (KeyError, ValueError) as e:
+        raise SceneMissing(log.path, f"the world cannot rebuild the log's scenario for its map ({e})"
+                           ) from None
+    path = directory / f"{spec.scenario_id}.osm"
+    directory.mkdir(parents=True, exist_ok=True)
+    write_scenario_map(scn, path)
+    return MapSpec(str(path), WORLD_ORIGIN)
 
 
 def table_map(log: RawLog, scenarios: ScenarioTable | None) -> MapSpec | None:
