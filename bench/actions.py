@@ -1,11 +1,15 @@
 """Throughput of the action-space maps T (encode) and D (decode), float32, batch 256, 2 threads.
 
-Run: .venv/bin/python bench/actions.py
+`--short` times a tenth of the iterations on 1 thread (the same maps, batch and figures, noisier; robust
+on busy shared cores) and reports the decoder floor without enforcing it.
+
+Run: .venv/bin/python bench/actions.py [--short]
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import torch
@@ -41,27 +45,33 @@ def _rate(fn, n_iter: int, batch: int) -> float:
 
 
 def main() -> None:
-    torch.set_num_threads(2)
+    short = "--short" in sys.argv[1:]
+    scale = 10 if short else 1
+    torch.set_num_threads(1 if short else 2)
     gen = torch.Generator().manual_seed(0)
     future, v0 = _synthetic_futures(BATCH, gen)
     actions = trajectory_to_actions(future, v0)
     assert actions.dtype == torch.float32 and torch.isfinite(actions).all()
 
     with torch.no_grad():
-        t_rate = _rate(lambda: trajectory_to_actions(future, v0), 100, BATCH)
-        d_rate = _rate(lambda: actions_to_trajectory(actions, v0), 500, BATCH)
+        t_rate = _rate(lambda: trajectory_to_actions(future, v0), 100 // scale, BATCH)
+        d_rate = _rate(lambda: actions_to_trajectory(actions, v0), 500 // scale, BATCH)
     act_grad = actions.clone().requires_grad_(True)
 
     def d_fwd_bwd() -> None:
         actions_to_trajectory(act_grad, v0).square().sum().backward()
 
-    d_grad_rate = _rate(d_fwd_bwd, 300, BATCH)
+    d_grad_rate = _rate(d_fwd_bwd, 300 // scale, BATCH)
 
     print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, batch={BATCH}, float32")
     print(f"T trajectory_to_actions         : {t_rate:12,.0f} trajectories/s")
     print(f"D actions_to_trajectory         : {d_rate:12,.0f} trajectories/s  (floor {D_FLOOR:,})")
     print(f"D forward+backward              : {d_grad_rate:12,.0f} trajectories/s")
-    if not math.isfinite(d_rate) or d_rate < D_FLOOR:
+    if not math.isfinite(d_rate):
+        raise SystemExit(f"D throughput {d_rate} is not finite")
+    if short:
+        print("(short mode: the floor is reported, not enforced)")
+    elif d_rate < D_FLOOR:
         raise SystemExit(f"D throughput {d_rate:,.0f}/s is below the {D_FLOOR:,}/s floor")
 
 

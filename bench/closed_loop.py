@@ -13,7 +13,9 @@ simulate (traffic, tracker, vehicle), plan (the expert's and CTRV's own planning
 score (closed-loop Truck-PDMS); then the stage's wall time projected for the default profile's test
 corpus with the catalog's methods on --workers processes.
 
-Run: .venv/bin/python bench/closed_loop.py [--scenarios 2] [--workers 2]
+`--short` drives one scenario (the same policies, phases and projection, from a single drive each).
+
+Run: .venv/bin/python bench/closed_loop.py [--scenarios 2] [--workers 2] [--short]
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from host import host_line  # bench/host.py: the script's own directory is on sys.path
 
-from bench.host import host_line
 from stages.lib.catalog import CATALOG
 from stages.lib.synth import corpus_specs, synth_one
 from truckvla.backbones import build_backbone
@@ -52,7 +54,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenarios", type=int, default=2, help="test scenarios (alternating families)")
     ap.add_argument("--workers", type=int, default=2, help="stage worker processes to project for")
+    ap.add_argument("--short", action="store_true", help="one scenario: a quick check that it runs")
     args = ap.parse_args()
+    if args.short:
+        args.scenarios = 1
     torch.set_num_threads(1)
     p = load_params(Path(__file__).resolve().parents[1] / "params.yaml", profile="default")
     specs = corpus_specs(p.synth)["test"]
@@ -95,7 +100,7 @@ def main() -> None:
                 for phase, value in drive.timings.items():
                     seconds[name][phase] += value
     n = len(chosen)
-    print(f"{host_line()}; one torch thread; "
+    print(f"{host_line(0.1 if args.short else 0.4)}; one torch thread; "
           f"{n} scenarios ({', '.join(s.scenario_id for s in chosen)}), replanning at "
           f"{p.closed_loop.replan_hz:g} Hz, {ticks['ctrv'] // n} ticks per drive")
     print(f"{'policy':8s} {'ticks/s':>8s} {'s/drive':>8s}  " + "  ".join(f"{k:>8s}" for k in PHASES))

@@ -14,7 +14,11 @@ Targets on the 2-core laptop: >= 150 images/s, <= 64 KB per window; the whole `d
 `--device cuda` adds the stage on that GPU (one process) and its largest token difference from the CPU
 cache of the same windows.
 
-Run: .venv/bin/python bench/embed.py [--logs 24] [--windows DIR [--limit N]] [--device cuda]
+`--short` synthesizes 3 logs (15 windows), times each backbone route by one call after its warm-up on 2
+windows (32 images, not 8 windows) on 1 thread, runs the stage parts as a full run does, and reads 20 cache
+batches, not 200 (the same code; figures from far fewer calls, so noisier and lower).
+
+Run: .venv/bin/python bench/embed.py [--logs 24] [--windows DIR [--limit N]] [--device cuda] [--short]
      (DIR: an ingested data/windows, e.g. of the default profile; default: synthesize --logs logs)
 """
 
@@ -99,14 +103,17 @@ def rate(fn, n_items: int, seconds: float = 4.0) -> str:
     return f"{n / (time.perf_counter() - start):7.1f} {n / (time.process_time() - cpu):9.1f}"
 
 
-def backbone_routes(images: np.ndarray, history: np.ndarray) -> None:
-    """images uint8 [8, 16, H, W, 3]: 8 windows."""
+def backbone_routes(images: np.ndarray, history: np.ndarray, short: bool = False) -> None:
+    """images uint8 [n, 16, H, W, 3]: n windows (8 in a full run), each route timed for 3 s after a
+    warm-up call on 1 and 2 threads (short: one call after the warm-up, on 1 thread)."""
+    seconds, thread_counts = (0.01, (1,)) if short else (3.0, (1, 2))
     cfg = load_params(REPO / "params.yaml").embed
 
     def normalized(x: np.ndarray) -> torch.Tensor:  # NHWC uint8 -> NCHW view, channels_last in memory
         return ((torch.from_numpy(x).float() - MEAN) / STD).permute(0, 3, 1, 2)
 
-    x16, x128 = normalized(images[0]), normalized(images.reshape(-1, *images.shape[2:]))
+    x16, x_all = normalized(images[0]), normalized(images.reshape(-1, *images.shape[2:]))
+    n_all, n_windows = len(x_all), len(images)
     net = load_lite0((cfg.input_height, cfg.input_width))
     net_cl = load_lite0((cfg.input_height, cfg.input_width)).to(memory_format=torch.channels_last)
 
@@ -114,28 +121,30 @@ def backbone_routes(images: np.ndarray, history: np.ndarray) -> None:
         on = {r: build_backbone(dataclasses.replace(cfg, runtime=r)) for r in ("torch", "openvino")}
         return [
             ("package eager, NCHW, 16 images/forward", lambda: net.extract_features(x16.contiguous()), 16),
-            ("package eager, NCHW, 128 images/forward", lambda: net.extract_features(x128.contiguous()), 128),
+            (f"package eager, NCHW, {n_all} images/forward", lambda: net.extract_features(x_all.contiguous()),
+             n_all),
             ("package eager, channels_last, 16/forward", lambda: net_cl.extract_features(x16), 16),
-            ("package eager, channels_last, 128/forward", lambda: net_cl.extract_features(x128), 128),
+            (f"package eager, channels_last, {n_all}/forward", lambda: net_cl.extract_features(x_all), n_all),
             ("BN folded, torch, 16/forward", lambda: on["torch"].features(x16), 16),
-            ("BN folded, torch, 128/forward", lambda: on["torch"].features(x128), 128),
+            (f"BN folded, torch, {n_all}/forward", lambda: on["torch"].features(x_all), n_all),
             ("BN folded, OpenVINO, 16/forward", lambda: on["openvino"].features(x16), 16),
-            ("BN folded, OpenVINO, 128/forward", lambda: on["openvino"].features(x128), 128),
-            ("encode(), 8 windows, torch", lambda: on["torch"].encode(images, history), 128),
-            ("encode(), 8 windows, OpenVINO", lambda: on["openvino"].encode(images, history), 128),
+            (f"BN folded, OpenVINO, {n_all}/forward", lambda: on["openvino"].features(x_all), n_all),
+            (f"encode(), {n_windows} windows, torch", lambda: on["torch"].encode(images, history), n_all),
+            (f"encode(), {n_windows} windows, OpenVINO", lambda: on["openvino"].encode(images, history),
+             n_all),
         ]
 
     print(f"backbone alone (decoded images in memory) {'images/s':>41s}  /cpu-s")
     threads = torch.get_num_threads()
     with torch.inference_mode():
-        for n_threads in (1, 2):
+        for n_threads in thread_counts:
             torch.set_num_threads(n_threads)
             for label, fn, n in routes():
-                print(f"  {n_threads} thread(s)  {label:44s} {rate(fn, n, 3.0)}")
+                print(f"  {n_threads} thread(s)  {label:44s} {rate(fn, n, seconds)}")
         tune_malloc()  # what the stage's workers do (process-wide, so measured last)
         torch.set_num_threads(1)
         for label, fn, n in routes()[-2:]:
-            print(f"  1 thread(s)  {label + ', malloc tuned':44s} {rate(fn, n, 3.0)}")
+            print(f"  1 thread(s)  {label + ', malloc tuned':44s} {rate(fn, n, seconds)}")
     torch.set_num_threads(threads)
     print(f"  (the stage: embed.runtime {cfg.runtime}, 2 workers x 1 thread, measured end to end below)")
 
@@ -205,7 +214,7 @@ def stage(cfg, windows: Path, tmp: Path, n_windows: int, device: torch.device) -
     return directory
 
 
-def cache_report(directory: Path, ids: list[str]) -> None:
+def cache_report(directory: Path, ids: list[str], n_batches: int = 200) -> None:
     n = len(ids)
     shards = sum(p.stat().st_size for p in directory.glob("shard-*.safetensors"))
     total = sum(p.stat().st_size for p in directory.iterdir())
@@ -216,7 +225,7 @@ def cache_report(directory: Path, ids: list[str]) -> None:
           f"{shards / n / 1024:.1f} KB/window in shards, {total / n / 1024:.1f} KB/window with index and "
           f"reports (target <= {TARGET_BYTES // 1024} KB: {verdict})")
     rng = np.random.default_rng(0)
-    batches = [[ids[i] for i in rng.choice(n, 32)] for _ in range(200)]
+    batches = [[ids[i] for i in rng.choice(n, 32)] for _ in range(n_batches)]
     start = time.perf_counter()
     cache.get(ids)
     first = time.perf_counter() - start
@@ -224,7 +233,7 @@ def cache_report(directory: Path, ids: list[str]) -> None:
     for b in batches:
         cache.get(b)
     print(f"ContextCache: first read of all {n} windows {first * 1e3:.0f} ms (opens and decodes the shards), "
-          f"then random batches of 32: {200 * 32 / (time.perf_counter() - start):,.0f} windows/s")
+          f"then random batches of 32: {n_batches * 32 / (time.perf_counter() - start):,.0f} windows/s")
 
 
 def main() -> None:
@@ -233,7 +242,10 @@ def main() -> None:
     parser.add_argument("--windows", type=Path, help="an ingested data/windows to read instead")
     parser.add_argument("--limit", type=int, default=200, help="windows taken from --windows")
     parser.add_argument("--device", default="cpu", help="also embed on this device (compute.device)")
+    parser.add_argument("--short", action="store_true", help="3 logs, one call per route: a quick check")
     args = parser.parse_args()
+    if args.short:
+        args.logs, args.limit = 3, min(args.limit, 15)
     device = torch_device(args.device)
     cfg = load_params(REPO / "params.yaml").embed
     with tempfile.TemporaryDirectory() as tmp:
@@ -243,11 +255,11 @@ def main() -> None:
         else:
             windows = synth_windows(tmp, args.logs)
         ids = pq.read_table(windows / "windows.parquet", columns=["window_id"])["window_id"].to_pylist()
-        images, history = WindowSource(windows).load(ids[:8])
+        images, history = WindowSource(windows).load(ids[:2] if args.short else ids[:8])
         print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (other work on the machine "
               "lowers the wall-clock rates; the per-CPU-second rates are what this code costs)")
-        backbone_routes(images, history)
-        cache_report(stage(cfg, windows, tmp, len(ids), device), ids)
+        backbone_routes(images, history, args.short)
+        cache_report(stage(cfg, windows, tmp, len(ids), device), ids, 20 if args.short else 200)
         print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
 

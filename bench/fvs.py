@@ -6,7 +6,10 @@ random (the cost does not depend on them), the context is 80 tokens of width 128
 embed cache. Each timing is the best of several interleaved rounds, so a busy shared CPU inflates
 them less. Target: FVS adds <= 20 % to SFT sampling at K = 10.
 
-Run: .venv/bin/python bench/fvs.py [--profile default] [--threads 1]
+`--short` takes 1 round, batches of 1 and 4 windows for inference and a training batch of 4 (the same
+modules, rollouts and figures, noisier; the overhead target is reported, not a verdict on so little).
+
+Run: .venv/bin/python bench/fvs.py [--profile default] [--threads 1] [--rounds 5] [--short]
 """
 
 from __future__ import annotations
@@ -45,7 +48,10 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (fvs.train.threads is 1)")
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--short", action="store_true", help="1 round, small batches: a quick check")
     args = ap.parse_args()
+    if args.short:
+        args.rounds = 1
     torch.set_num_threads(args.threads)
     p = load_params("params.yaml", profile=args.profile)
     cfg = p.fvs
@@ -69,14 +75,14 @@ def main() -> None:
         print(f"  {name:16s} {n_trainable(m):7d} trainable parameters")
 
     print("\ninference per window (best of interleaved rounds):")
-    for batch in (1, 64):
+    for batch in (1, 4) if args.short else (1, 64):
         g = torch.Generator().manual_seed(1)
         ctx = torch.randn(batch, *CONTEXT, generator=g)
         noise = torch.randn(batch, expert.horizon, 2, generator=g)
         v0 = torch.full((batch,), 20.0)
         fns = {"sft": partial(_sample, expert, None, ctx, noise, v0, cfg.alpha)}
         fns.update({n: partial(_sample, expert, m, ctx, noise, v0, cfg.alpha) for n, m in modules.items()})
-        reps = 5 if batch == 1 else 1
+        reps = 5 if batch == 1 and not args.short else 1
         best = {n: float("inf") for n in fns}
         for _ in range(args.rounds):  # interleaved: every method sees the same CPU conditions
             for n, fn in fns.items():
@@ -88,7 +94,7 @@ def main() -> None:
             print(f"  batch {batch:3d}  {n:16s} {1000 * t / batch:8.2f} ms/window{extra}"
                   f"{'  OVER TARGET' if over else ''}")
 
-    b = cfg.train.batch_size
+    b = 4 if args.short else cfg.train.batch_size
     print(f"\ntraining steps/s (batch {b}: frozen + steered rollout, backward, AdamW):")
     g = torch.Generator().manual_seed(2)
     ctx = torch.randn(b, *CONTEXT, generator=g)
@@ -102,7 +108,8 @@ def main() -> None:
         module.train()
         opt = torch.optim.AdamW(module.parameters(), lr=1e-4)
         for mode in (("exact", "detached") if name.startswith("fvs") else ("detached",)):
-            t = best_time(partial(_train_step, expert, module, opt, cfg, mode, batch_data), 3, 2)
+            rounds, reps = (1, 1) if args.short else (3, 2)
+            t = best_time(partial(_train_step, expert, module, opt, cfg, mode, batch_data), rounds, reps)
             label = f"{mode} gradients" if name.startswith("fvs") else "frozen rollout"
             print(f"  {name:16s} {label:18s} {1 / t:7.2f} steps/s  ({1000 * t:7.1f} ms/step)")
 

@@ -5,7 +5,10 @@ processes; to finish in <= 6 minutes on 2 cores a single core must render and en
 images/s. Scenes come from the simulator (one per family, truck and car), or from a hand-made
 construction + accident scene when the simulator is not importable.
 
-Run: .venv/bin/python bench/render.py [--repeats 3]
+`--short` renders 2 s of two of the scenes (construction truck, general car) once, and reports the floor
+without enforcing it (the same renderer, JPEG and MCAP round trip; fewer frames to average).
+
+Run: .venv/bin/python bench/render.py [--repeats 3] [--short]
 """
 
 from __future__ import annotations
@@ -86,28 +89,32 @@ def _hand_made(vehicle: str, n: int = 160) -> Drive:
     )
 
 
-def _scenes() -> tuple[str, list[Drive]]:
+def _scenes(short: bool = False) -> tuple[str, list[Drive]]:
+    cells = [("construction", "truck"), ("accident", "truck"), ("general", "truck"), ("general", "car")]
     try:
         from truckvla.world.simulate import simulate
 
         specs = [
-            ScenarioSpec(f"bench-{fam}-{veh}", fam, veh, 11 + k, 16.0)
-            for k, (fam, veh) in enumerate(
-                [("construction", "truck"), ("accident", "truck"), ("general", "truck"), ("general", "car")]
-            )
+            ScenarioSpec(f"bench-{fam}-{veh}", fam, veh, 11 + k, 2.0 if short else 16.0)
+            for k, (fam, veh) in enumerate(cells)
+            if not short or k in (0, 3)
         ]
         return "simulator", [simulate(s) for s in specs]
     except Exception as e:  # the simulator is not there (yet) or broke: still measure the renderer
         print(f"(simulator unavailable: {type(e).__name__}: {e}; using hand-made scenes)")
-        return "hand-made", [_hand_made("truck"), _hand_made("car")]
+        n = 20 if short else 160
+        return "hand-made", [_hand_made("truck", n), _hand_made("car", n)]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3, help="passes over the scenes; the best is reported")
+    ap.add_argument("--short", action="store_true", help="2 s of two scenes, once: a quick check")
     args = ap.parse_args()
+    if args.short:
+        args.repeats = 1
     cv2.setNumThreads(1)
-    source, drives = _scenes()
+    source, drives = _scenes(args.short)
     params = [cv2.IMWRITE_JPEG_QUALITY, 85]
     best_render = best_total = 0.0
     jpeg_bytes = n_jpeg = 0
@@ -159,13 +166,16 @@ def main() -> None:
     print(f"render only                  : {best_render:8.0f} images/s (1 core)")
     print(f"render + JPEG                : {best_total:8.0f} images/s (1 core; floor {FLOOR:.0f})")
     print(f"JPEG size                    : {jpeg_bytes / max(n_jpeg, 1):8.0f} bytes/image")
+    label = f"MCAP, {log.duration_s + 0.1:.0f} s scenario"
     print(
-        f"MCAP, {log.duration_s + 0.1:.0f} s scenario          : {size / 1e3:8.0f} kB "
+        f"{label:29s}: {size / 1e3:8.0f} kB "
         f"(JPEG payload {jpeg_total / 1e3:.0f} kB; zstd also squeezes the repeated JPEG headers)"
     )
     print(f"MCAP write / read            : {t_write * 1e3:8.0f} ms / {t_read * 1e3:.0f} ms")
     print(f"synth estimate (450k images) : {450_000 / (2 * best_total):8.0f} s of rendering on 2 cores")
-    if best_total < FLOOR:
+    if args.short:
+        print("(short mode: the floor is reported, not enforced)")
+    elif best_total < FLOOR:
         raise SystemExit(f"render + JPEG {best_total:.0f} images/s is below the {FLOOR:.0f}/s floor")
 
 

@@ -14,7 +14,10 @@ On a CPU the speed-up is bounded by compute: one candidate is already 64 action 
 runs its matmuls at a sizeable share of the peak, and batching can only lift that share to the roof
 (printed as the "ceiling").
 
-Run: .venv/bin/python bench/sample.py [--windows 32] [--threads 2] [--rounds 3]
+`--short` times 2 windows per batched call, 1 window in the loops and 1 round with no warm-up call, on
+1 thread unless --threads (the same code and figures, noisier; the target is reported as in a full run).
+
+Run: .venv/bin/python bench/sample.py [--windows 32] [--threads 2] [--rounds 3] [--short]
 """
 
 from __future__ import annotations
@@ -33,8 +36,9 @@ CANDIDATES = 16
 TARGET = 8.0
 
 
-def best_time(fn, rounds: int) -> float:
-    fn()
+def best_time(fn, rounds: int, warm_up: bool = True) -> float:
+    if warm_up:
+        fn()
     best = float("inf")
     for _ in range(rounds):
         start = time.perf_counter()
@@ -56,9 +60,12 @@ def matmul_peak(rounds: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--windows", type=int, default=32, help="windows per batched call")
-    ap.add_argument("--threads", type=int, default=0, help="0 = all cores")
+    ap.add_argument("--threads", type=int, default=0, help="0 = all cores (--short: 1)")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--short", action="store_true", help="2 windows, 1 round: a quick check that it runs")
     args = ap.parse_args()
+    if args.short:
+        args.windows, args.rounds, args.threads = 2, 1, args.threads or 1
     if args.threads:
         torch.set_num_threads(args.threads)
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml", profile="default")
@@ -68,7 +75,7 @@ def main() -> None:
     b, k = args.windows, params.expert.sample_steps
     z = torch.randn(b, n_tokens, dim)
     noise = torch.randn(b, CANDIDATES, 64, 2)
-    loop_windows = 2  # enough to time the per-window cost of the loops
+    loop_windows = 1 if args.short else 2  # enough to time the per-window cost of the loops
 
     def batched():
         best_of(expert, z, noise)
@@ -91,13 +98,14 @@ def main() -> None:
             euler_sample(expert, z, noise[:, j])
 
     flops_per_window = CANDIDATES * k * expert.flops_per_sample(n_tokens)
+    warm = not args.short  # short: the single round is also the first call
     with torch.inference_mode():
         peak = matmul_peak(args.rounds)
         rates = {
-            "batched": b / best_time(batched, args.rounds),
-            "loop": loop_windows / best_time(loop, args.rounds),
-            "naive loop": loop_windows / best_time(naive_loop, args.rounds),
-            "loop/windows": b / best_time(loop_window_batched, args.rounds),
+            "batched": b / best_time(batched, args.rounds, warm),
+            "loop": loop_windows / best_time(loop, args.rounds, warm),
+            "naive loop": loop_windows / best_time(naive_loop, args.rounds, warm),
+            "loop/windows": b / best_time(loop_window_batched, args.rounds, warm),
         }
         same = torch.allclose(
             best_of(expert, z[:2], noise[:2])[:, 3],

@@ -6,7 +6,9 @@ The default study scores 130 test windows x (1 logged + 1 CTRV + 10 models x 5 s
 inside the issue's 5-minute budget on 2 shared cores, so one rollout must take well under 50 ms.
 The host (its CPU, torch's kernel set, 1-thread fp32 matmul GFLOP/s: bench/host.py) is printed too.
 
-Run: .venv/bin/python bench/score.py [n_logs] [plans_per_window]
+`--short` scores one log's windows with 1 extra plan each (the same code; fewer rollouts to average).
+
+Run: .venv/bin/python bench/score.py [n_logs] [plans_per_window] [--short]
 """
 
 from __future__ import annotations
@@ -50,11 +52,13 @@ def test_logs(n: int) -> list[Path]:
 
 
 def main() -> None:
-    n_logs = int(sys.argv[1]) if len(sys.argv) > 1 else 6
-    n_plans = int(sys.argv[2]) if len(sys.argv) > 2 else 10
+    short = "--short" in sys.argv[1:]
+    argv = [a for a in sys.argv[1:] if a != "--short"]
+    n_logs = int(argv[0]) if argv else 1 if short else 6
+    n_plans = int(argv[1]) if len(argv) > 1 else 1 if short else 10
     p = load_params()
     cfg = p.score
-    print(host_line())
+    print(host_line(0.1 if short else 0.4))
     t_load = t_track = t_score = 0.0
     windows = rollouts = 0
     for path in test_logs(n_logs):

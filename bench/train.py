@@ -13,8 +13,11 @@ still gives its unloaded numbers as long as it has some quiet seconds.
 
 `--device cuda` (and `--amp`) times the same loop on a GPU against that GPU's fp32 matmul peak.
 
+`--short` times 2 steps per round, 1 round, on 40 synthetic windows (the same loop and figures, noisier),
+and validates 16 windows once.
+
 Run: .venv/bin/python bench/train.py [--steps 20] [--rounds 5] [--threads N] [--batch N] [--sizes]
-                                     [--device cpu|cuda|cuda:N] [--amp]
+                                     [--device cpu|cuda|cuda:N] [--amp] [--short]
 """
 
 from __future__ import annotations
@@ -69,8 +72,9 @@ def seconds_per_step(cfg: ExpertConfig, train_cfg, windows, contexts, steps: int
     """One timing round: `steps` updates of the real loop (validation excluded: TrainResult.train_s)."""
     torch.manual_seed(0)
     expert = ActionExpert(cfg, contexts.dim)
-    run_cfg = dataclasses.replace(
-        train_cfg, steps=steps, warmup_steps=1, val_every=10**9, checkpoint_every=10**9, ema_decay=0.0
+    run_cfg = dataclasses.replace(  # val_early: the params' early validations lie past these few steps
+        train_cfg, steps=steps, warmup_steps=1, val_every=10**9, val_early=(), checkpoint_every=10**9,
+        ema_decay=0.0,
     )
     train, val = (
         windows.subset(range(len(windows) - 8)),
@@ -93,7 +97,10 @@ def main() -> None:
     ap.add_argument("--sizes", action="store_true", help="also time other expert sizes")
     ap.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N (compute.device)")
     ap.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA (compute.amp)")
+    ap.add_argument("--short", action="store_true", help="2 steps, 1 round, 40 windows: a quick check")
     args = ap.parse_args()
+    if args.short:
+        args.steps, args.rounds = 2, 1
     device = torch_device(args.device)
 
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml", profile="default")
@@ -103,7 +110,7 @@ def main() -> None:
     train_cfg = dataclasses.replace(train_cfg, threads=threads, batch_size=args.batch or train_cfg.batch_size)
     n_tokens = 16 * params.embed.grid**2 + 16
     dim = params.embed.dim
-    windows, contexts = synthetic(512, n_tokens, dim)
+    windows, contexts = synthetic(40 if args.short else 512, n_tokens, dim)
 
     configs = [params.expert]
     if args.sizes:
@@ -150,9 +157,9 @@ def main() -> None:
         )
     torch.manual_seed(0)
     expert = ActionExpert(params.expert, dim).to(device)
-    val = windows.subset(range(100))
+    val = windows.subset(range(16 if args.short else 100))
     val_s = float("inf")
-    for _ in range(3):
+    for _ in range(1 if args.short else 3):
         start = time.perf_counter()
         validate(expert, val, contexts, seed=0)
         val_s = min(val_s, time.perf_counter() - start)

@@ -4,7 +4,10 @@ stage's whole per-scenario work (simulate + render 4 cameras + JPEG + MCAP write
 The `default` study synthesizes ~700 scenarios inside a synth budget of 6 minutes on 2 cores, so
 one scenario must simulate in well under 0.1 s. bench/render.py breaks rendering down further.
 
-Run: .venv/bin/python bench/world.py [n_per_cell] [duration_s]
+`--short` simulates 1 scenario per cell of 4 s drives and synthesizes 1 per family (the same code, figures
+from a single sample each).
+
+Run: .venv/bin/python bench/world.py [n_per_cell] [duration_s] [--short]
 """
 
 from __future__ import annotations
@@ -24,8 +27,10 @@ BUDGET_S = 0.1  # per scenario
 
 
 def main() -> None:
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 30
-    duration = float(sys.argv[2]) if len(sys.argv) > 2 else 12.0
+    short = "--short" in sys.argv[1:]
+    argv = [a for a in sys.argv[1:] if a != "--short"]
+    n = int(argv[0]) if argv else 1 if short else 30
+    duration = float(argv[1]) if len(argv) > 1 else 4.0 if short else 12.0
     print(f"simulate(), {n} scenarios per cell, {duration:.0f} s drives at 10 Hz (layout time separate)")
     print(f"{'vehicle':8s} {'family':13s} {'layout ms':>10s} {'sim ms':>8s} {'scen/s':>8s}")
     worst = 0.0
