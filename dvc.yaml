@@ -24,6 +24,7 @@ stages:
       - truckvla/config.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/numerics.py
       - truckvla/sharding.py
       - truckvla/timebase.py
       - truckvla/world
@@ -52,6 +53,7 @@ stages:
       - truckvla/config.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/numerics.py
       - truckvla/timebase.py
       - truckvla/world
       - data/raw/synth/shards
@@ -77,6 +79,7 @@ stages:
       - truckvla/__init__.py
       - truckvla/config.py
       - truckvla/logs
+      - truckvla/numerics.py
       - truckvla/timebase.py
       - ${ingest.sources.car}
       - ${ingest.sources.targeted}
@@ -102,6 +105,7 @@ stages:
       - stages/split.py
       - truckvla/__init__.py
       - truckvla/config.py
+      - truckvla/numerics.py
       - truckvla/splits.py
       - truckvla/timebase.py
       - data/windows/windows.parquet
@@ -133,6 +137,7 @@ stages:
       - truckvla/device.py
       - truckvla/logs/__init__.py
       - truckvla/logs/topics.py
+      - truckvla/numerics.py
       - truckvla/sharding.py
       - truckvla/timebase.py
       - data/windows
@@ -175,6 +180,7 @@ stages:
       - truckvla/logs/topics.py
       - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/seeds.py
       - truckvla/timebase.py
       - truckvla/training.py
@@ -220,6 +226,7 @@ stages:
       - truckvla/logs/topics.py
       - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/seeds.py
       - truckvla/timebase.py
       - truckvla/training.py
@@ -269,6 +276,7 @@ stages:
       - truckvla/logs/topics.py
       - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/seeds.py
       - truckvla/steer_training.py
       - truckvla/steering.py
@@ -330,6 +338,7 @@ stages:
       - truckvla/logs/topics.py
       - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/seeds.py
       - truckvla/steering.py
       - truckvla/timebase.py
@@ -385,6 +394,7 @@ stages:
       - truckvla/logs/topics.py
       - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/seeds.py
       - truckvla/steering.py
       - truckvla/timebase.py
@@ -434,6 +444,7 @@ stages:
       - truckvla/config.py
       - truckvla/logs
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/scoring
       - truckvla/timebase.py
       - truckvla/world
@@ -487,6 +498,7 @@ stages:
       - truckvla/logs
       - truckvla/loop.py
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/scoring
       - truckvla/seeds.py
       - truckvla/steering.py
@@ -555,6 +567,7 @@ stages:
       - truckvla/flow.py
       - truckvla/logs
       - truckvla/metrics.py
+      - truckvla/numerics.py
       - truckvla/scoring
       - truckvla/seeds.py
       - truckvla/steering.py

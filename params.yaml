@@ -10,6 +10,7 @@ shards:                  # synth and embed run one DVC matrix member per shard (
 compute:                 # where torch runs: embed, base, sft, fvs, sweep and eval read this section
   device: auto           # auto | cpu | cuda | cuda:N; auto = the GPU when torch sees one, else the CPU
   amp: false             # bf16 autocast on CUDA: faster, numbers differ at bf16 precision (docs/perf.md)
+  reproducible: true     # cap the CPU kernels at AVX2 on x86-64: the same bits on every x86 host (docs/perf.md)
 
 synth:
   enabled: true          # set false when ingest.sources point at your own logs

@@ -37,6 +37,7 @@ from prefect.tasks import exponential_backoff
 
 from pipeline.dvc import StageFailed, repro, stage_graph, stale_stages
 from stages.lib import paths
+from truckvla import numerics
 from truckvla.config import PROFILES, OrchestrationConfig, Params, load_params
 
 
@@ -103,6 +104,7 @@ def study(root: str = ".", force: list[str] | None = None, record: bool = True) 
     logger = get_run_logger()
     root = str(Path(root).resolve())
     params = study_params(root)
+    numerics.apply(root)  # the study's compute.reproducible for every process the flow starts
     cfg = params.orchestration
     graph = stage_graph(root)
     unknown = sorted(set(force or ()) - set(graph.order))
@@ -165,7 +167,8 @@ def record_study(root: str, params: Params, results: dict, seconds: float) -> st
     tracker = Tracker(params.profile, uri=tracking_uri(root))
     candidate = study_candidate(root)
     with tracker.start_run("study-flow", tags={"stage": "study-flow", **git_commit(root)},
-                           params={"orchestration": dataclasses.asdict(params.orchestration)}) as run:
+                           params={"orchestration": dataclasses.asdict(params.orchestration),
+                                   "numerics": numerics.applied()}) as run:
         run.log_metrics({f"stage_s/{s}": r["seconds"] for s, r in results.items()}, 0)
         run.log_metrics({"study_s": seconds,
                          **{f"candidate/{v}/val_ade_6.4s": s for v, s in candidate.val_scores.items()},

@@ -37,6 +37,7 @@ from stages.lib.closed_loop import (
 )
 from stages.lib.common import StageError, params, run, write_json
 from stages.lib.pool import map_tasks, worker_count
+from truckvla.numerics import applied as numerics_applied
 
 
 def main() -> None:
@@ -66,6 +67,7 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(rows), OUT / "per_scenario.parquet")
     payload = summarize(rows, logs, seeds, not_driven, wall, n_workers, p)
+    payload["protocol"]["numerics"] = numerics_applied()
     write_json(OUT / "metrics.json", payload)
     print(f"closed loop: {len(rows)} drives in {wall:.1f} s ({payload['timing']['ticks_per_s']:.1f} ticks/s)")
     for method, cells in payload["methods"].items():
@@ -77,4 +79,3 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
-

@@ -46,6 +46,7 @@ from truckvla.logs.errors import LogError
 from truckvla.logs.files import log_files
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.scene import SceneMissing
+from truckvla.numerics import applied as numerics_applied
 from truckvla.scoring.windows import LOGGED, load_log, score_window
 
 
@@ -126,6 +127,7 @@ def main() -> None:
     payload["incomplete"] = incomplete
     payload["unscorable_windows"] = bad_windows
     payload["unscorable_plans"] = bad_plans
+    payload["protocol"]["numerics"] = numerics_applied()
     write_json(OUT / "metrics.json", payload)
     n_scored = payload["protocol"]["windows_scored"]
     print(f"score: {len(rows)} rollouts in {n_scored} windows ({len(unscorable)} logs unscorable, "
@@ -141,4 +143,3 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
-

@@ -623,6 +623,9 @@ class ComputeConfig:
 
     device: str  # auto | cpu | cuda | cuda:N
     amp: bool  # bf16 autocast of the forward passes on CUDA
+    # cap torch, MKL, oneDNN, OpenVINO, numpy and OpenBLAS at AVX2 on x86-64, so every x86 host gives the
+    # same bits (truckvla/numerics.py reads it from params.yaml before those load; docs/perf.md)
+    reproducible: bool = True
 
     def __post_init__(self):
         if not DEVICE_SPEC.fullmatch(self.device):

@@ -51,6 +51,7 @@ from truckvla.backbones import (
 from truckvla.cache import REPORT_FILE, CacheWriter, set_active, shard_root
 from truckvla.config import EmbedConfig
 from truckvla.device import describe
+from truckvla.numerics import applied as numerics_applied
 from truckvla.sharding import shard_of
 
 OUT = paths.CACHE
@@ -251,6 +252,7 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
         "images_encoded": images,
         "workers": n_workers if tasks else 0,
         "device": describe(device),
+        "numerics": numerics_applied(),
         "shards_written": writer.shards_written,
         "seconds": round(time.perf_counter() - start, 2),
         "images_per_s": round(images / encode_seconds, 1) if images else None,
@@ -270,4 +272,3 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
           + (f" ({report['images_per_s']} images/s)" if images else "")
           + (f"; reasons in {directory / REPORT_FILE}" if skipped else ""))
     return report
-

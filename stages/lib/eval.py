@@ -54,6 +54,7 @@ from truckvla.evaluation import (
     window_table,
 )
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS
+from truckvla.numerics import applied as numerics_applied
 
 OUT = paths.EVAL
 
@@ -185,6 +186,7 @@ def evaluate(p: Params) -> None:
             "inference": settings,  # each model's own, from its config.json
             "params_differ": differences,
             "device": describe(device),
+            "numerics": numerics_applied(),  # the CPU kernel caps (compute.reproducible)
         },
         "methods": methods,
         "wall_s": round(wall, 1),
@@ -251,4 +253,3 @@ def track(p: Params, payload: dict, data_tags: dict) -> None:
         tags={"stage": "eval", **git_commit(), **data_tags},
     ) as tracked:
         tracked.log_artifacts(OUT, "eval")
-

@@ -37,6 +37,7 @@ from truckvla.contexts import Preloaded
 from truckvla.device import describe, torch_device
 from truckvla.expert import WEIGHTS_FILE, ActionExpert
 from truckvla.loop import VAL_METRIC, NonFiniteLossError
+from truckvla.numerics import applied as numerics_applied
 from truckvla.steer_training import eta_reference, freeze, train_steering, validate_steering
 from truckvla.steering import ARCHS, SteeringSpec, build_steering, n_trainable, steering_specs
 
@@ -131,7 +132,8 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
     run_params = {"model": name, "stage": STAGE, "init": init_id.split(":")[0], "profile": p.profile,
                   "fvs": asdict(cfg), "spec": asdict(spec), "expert": asdict(p.expert),
                   "n_params": counts[name], "n_train_windows": len(train), "n_val_windows": len(val),
-                  "eta_reference": reference, "device": describe(device), "amp": p.compute.amp}
+                  "eta_reference": reference, "device": describe(device), "amp": p.compute.amp,
+                  "numerics": numerics_applied()}
     tags = {"stage": STAGE, "model": name, "sft.init": init_id, **git_commit(), **inputs.data_tags}
     with tracker.start_run(name, params=run_params, tags=tags) as tracked:
         start = time.perf_counter()
@@ -167,6 +169,7 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
             "steps_per_s": round(result.steps_per_s(), 3),
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "device": run_params["device"],
+            "numerics": run_params["numerics"],
             "mlflow_run_id": tracked.run_id,
         }
         write_json(out_dir / METRICS_FILE, summary)
@@ -179,4 +182,3 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
           f"final {result.final_val[VAL_METRIC]:.3f} m); "
           f"{wall:.1f} s, {summary['steps_per_s']} steps/s")
     return summary
-

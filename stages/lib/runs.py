@@ -36,6 +36,7 @@ from truckvla.datasets import WindowSet, WindowTable, read_window_table
 from truckvla.device import describe, torch_device
 from truckvla.expert import ActionExpert, CheckpointError, load_expert, state_fingerprint
 from truckvla.loop import VAL_METRIC, NonFiniteLossError
+from truckvla.numerics import applied as numerics_applied
 from truckvla.training import train_expert, validate
 
 WINDOWS = paths.WINDOWS
@@ -212,6 +213,7 @@ def train_model(
         "context_dim": inputs.cache.dim,
         "backbone": inputs.backbone_id,
         "device": describe(device),
+        "numerics": numerics_applied(),  # the CPU kernel caps (compute.reproducible; truckvla.numerics)
         "amp": params.compute.amp,
     }
     tags = {"stage": stage, "model": name, **git_commit(), **inputs.data_tags}
@@ -273,6 +275,7 @@ def train_model(
             "resumed_from": result.resumed_from,
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "device": run_params["device"],
+            "numerics": run_params["numerics"],
             "mlflow_run_id": run.run_id if run else None,
         }
         write_json(out_dir / METRICS_FILE, summary)
