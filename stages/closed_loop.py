@@ -79,3 +79,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     run(main)
+

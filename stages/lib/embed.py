@@ -272,3 +272,4 @@ def embed(cfg: EmbedConfig, windows_dir: Path = WINDOWS, root: Path = OUT,
           + (f" ({report['images_per_s']} images/s)" if images else "")
           + (f"; reasons in {directory / REPORT_FILE}" if skipped else ""))
     return report
+

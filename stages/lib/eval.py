@@ -253,3 +253,4 @@ def track(p: Params, payload: dict, data_tags: dict) -> None:
         tags={"stage": "eval", **git_commit(), **data_tags},
     ) as tracked:
         tracked.log_artifacts(OUT, "eval")
+

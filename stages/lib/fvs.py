@@ -182,3 +182,4 @@ def train_one(name, spec, p, expert, init_id, train, val, contexts, inputs, trac
           f"final {result.final_val[VAL_METRIC]:.3f} m); "
           f"{wall:.1f} s, {summary['steps_per_s']} steps/s")
     return summary
+
