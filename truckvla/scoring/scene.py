@@ -151,12 +151,17 @@ def _rebuild(logged: LoggedScene) -> Scenario:
 
 
 def _world_map(logged: LoggedScene, scn: Scenario, ego_xy: np.ndarray) -> RoadMap:
-    s_ego, _ = to_road(scn.road, ego_xy[:, 0], ego_xy[:, 1])
-    s_lo = max(float(scn.road.s[0]), float(s_ego.min()) - MARGIN_BEHIND_M)
-    s_hi = min(float(scn.road.s[-1]), float(s_ego.max()) + MARGIN_AHEAD_M)
-    start_lane = int(logged.metadata.get("ego_start_lane", scn.ego_lane))
-    llmap = scenario_lanelet_map(scn, start_lane, s_lo, s_hi)
+    llmap = scenario_lanelet_map(scn, **world_map_stretch(logged.metadata, scn, ego_xy))
     return road_map(llmap, f"the world's map of {scn.spec.scenario_id} (world_seed {scn.spec.seed})")
+
+
+def world_map_stretch(metadata: dict, scn: Scenario, ego_xy: np.ndarray) -> dict:
+    """What of the world's road a log's map covers: MARGIN_BEHIND_M behind the logged drive to
+    MARGIN_AHEAD_M ahead of it, with the taper side of the log's start lane."""
+    s_ego, _ = to_road(scn.road, ego_xy[:, 0], ego_xy[:, 1])
+    return {"start_lane": int(metadata.get("ego_start_lane", scn.ego_lane)),
+            "s_lo": max(float(scn.road.s[0]), float(s_ego.min()) - MARGIN_BEHIND_M),
+            "s_hi": min(float(scn.road.s[-1]), float(s_ego.max()) + MARGIN_AHEAD_M)}
 
 
 def _match_statics(logged: LoggedScene, scn: Scenario) -> tuple[str, ...]:

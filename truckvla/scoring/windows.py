@@ -16,7 +16,7 @@ from truckvla.logs.topics import DEFAULT_TOPICS, TopicMap
 from truckvla.logs.windows import interpolate_poses
 from truckvla.scoring.planning_score import score_rollout, window_scene
 from truckvla.scoring.road_map import MapError, load_map, road_map
-from truckvla.scoring.scene import ScoringScene, scoring_scene
+from truckvla.scoring.scene import ScoringScene, scoring_scene, world_map_stretch
 from truckvla.scoring.tracker import Rollout, initial_state, local_to_world, track
 from truckvla.scoring.tracks import check_scene_frame, ego_scene, read_detections
 from truckvla.world.lanelet_map import WORLD_ORIGIN, write_scenario_map
@@ -67,7 +67,8 @@ def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTabl
 
 
 def world_map(log: RawLog, directory: Path) -> MapSpec:
-    """The Lanelet2 map of a synthetic log's scenario, written by the world into `directory`."""
+    """The Lanelet2 map of a synthetic log's scenario around its drive, written by the world into
+    `directory`: the same lanes and closed areas as the in-memory map, through lanelet2's writer."""
     meta = log.metadata
     try:
         spec = ScenarioSpec(meta["scenario_id"], meta["family"], meta["vehicle"], int(meta["world_seed"]),
@@ -78,7 +79,7 @@ def world_map(log: RawLog, directory: Path) -> MapSpec:
                            ) from None
     path = directory / f"{spec.scenario_id}.osm"
     directory.mkdir(parents=True, exist_ok=True)
-    write_scenario_map(scn, path)
+    write_scenario_map(scn, path, **world_map_stretch(meta, scn, log.pose[:, :2]))
     return MapSpec(str(path), WORLD_ORIGIN)
 
 

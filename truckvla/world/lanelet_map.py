@@ -41,9 +41,10 @@ def world_projector(origin: tuple[float, float] = WORLD_ORIGIN) -> LocalCartesia
     return LocalCartesianProjector(Origin(*origin))
 
 
-def write_scenario_map(scn: Scenario, path, origin: tuple[float, float] = WORLD_ORIGIN) -> None:
-    """The scenario's map (`scenario_lanelet_map`, the whole road) as a Lanelet2 .osm at `path`."""
-    write(str(path), scenario_lanelet_map(scn), world_projector(origin))
+def write_scenario_map(scn: Scenario, path, origin: tuple[float, float] = WORLD_ORIGIN, **stretch) -> None:
+    """The scenario's map (`scenario_lanelet_map`; `stretch`: its start_lane, s_lo, s_hi, default the
+    whole road) as a Lanelet2 .osm at `path`."""
+    write(str(path), scenario_lanelet_map(scn, **stretch), world_projector(origin))
 
 
 def scenario_lanelet_map(scn: Scenario, start_lane: int | None = None, s_lo: float | None = None,
