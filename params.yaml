@@ -35,7 +35,7 @@ synth:
     construction: 10
 
 ingest:
-  sources:               # corpus -> directory of MCAP logs (dvc.yaml tracks these as deps)
+  sources:               # corpus -> its logs: a directory (MCAP files, ROS 2 bag directories), a bag or a file (dvc.yaml tracks these as deps)
     car: data/raw/synth/car
     targeted: data/raw/synth/targeted
     general: data/raw/synth/general
@@ -65,7 +65,9 @@ ingest:
       - -0.1
       - 0.0
     max_gap_s: 0.25
-  strict: false
+  clock_tolerance_s: 0.2 # header stamp vs log_time: a topic's steps, and its clock against the log's
+  jump_tolerance_m: 0.5  # a TF/pose sample this far off the line through its neighbours: a jump, rejected
+  strict: false          # also rejects a log whose topics' clocks disagree (beyond clock_tolerance_s)
   workers: 0
 
 split:

@@ -1,10 +1,13 @@
-"""DVC stage `ingest`: MCAP logs -> prediction windows.
+"""DVC stage `ingest`: MCAP logs and ROS 2 bags -> prediction windows.
 
-Reads every `*.mcap` under each corpus directory of `ingest.sources` (at any depth: the synth shards
-write <corpus>/shard-<k>/) through the configured topic map and writes
+Reads every log under each corpus source of `ingest.sources` (a directory, at any depth: the synth shards
+write <corpus>/shard-<k>/; or one bag directory or file): MCAP files (`*.mcap`, `*.mcap.zstd`), rosbag2
+bag directories (metadata.yaml and its parts, one log however split) and `*.db3` files
+(truckvla.logs.files), through the configured topic map, and writes
   data/windows/windows.parquet          one row per window (truckvla.logs.windows.window_row)
   data/windows/images/<corpus>.parquet  image_id -> JPEG bytes of every referenced frame
-  data/windows/ingest_report.json       files read, windows made, every rejection with its reason
+  data/windows/ingest_report.json       logs read, windows made, every rejection with its reason, every
+                                        path under a source that is not read, and why (`skipped`)
 A bad file or window is rejected with a reason and the rest goes on; the stage fails only when
 nothing usable remains, or on the first rejection when `ingest.strict` is set. Files are read sorted
 by file name (then path) per corpus, and a window records its log's file name (`source_file`), not its
@@ -33,7 +36,7 @@ from stages.lib.ingest import (
 )
 from stages.lib.pool import worker_count
 from stages.lib.topics import topic_map
-from truckvla.logs.files import log_files
+from truckvla.logs.files import scan
 
 
 def main() -> None:
@@ -41,19 +44,23 @@ def main() -> None:
     cfg = study.ingest
     # a bad topic map or table stops the stage before any file is read
     topic_map(cfg, scene=False), scenario_table(cfg)
-    jobs, missing = [], []
-    for corpus, directory in cfg.sources.items():
-        if not Path(directory).is_dir():
-            missing.append(f"{corpus}: {directory}")
+    jobs, missing, skipped = [], [], []
+    table = (cfg.scenario_table,) if cfg.scenario_table else ()
+    for corpus, source in cfg.sources.items():
+        if not Path(source).exists():
+            missing.append(f"{corpus}: {source}")
             continue
-        jobs += [(str(p), corpus, cfg) for p in log_files(directory)]
+        logs, passed = scan(source, ignore=table)
+        jobs += [(str(p), corpus, cfg) for p in logs]
+        skipped += [{"corpus": corpus, "path": s.path, "reason": s.reason} for s in passed]
     # Logs accepted by the retraining flow (pipeline/retrain.py) join their training corpus, never test.
     accepted = Path(study.orchestration.retrain.accepted_dir)
     for corpus in RETRAIN_CORPORA:
-        jobs += [(str(p), corpus, cfg) for p in log_files(accepted / corpus)]
+        jobs += [(str(p), corpus, cfg) for p in scan(accepted / corpus)[0]]
     if missing:
-        raise StageError(f"ingest.sources directories not found ({'; '.join(missing)}): run the synth stage "
-                         "(dvc repro synth) or point ingest.sources at your MCAP logs")
+        raise StageError(f"ingest.sources not found ({'; '.join(missing)}): run the synth stage "
+                         "(dvc repro synth) or point ingest.sources at your logs (directories, bag "
+                         "directories or files)")
 
     (OUT / "images").mkdir(parents=True, exist_ok=True)
     writers: dict[str, pq.ParquetWriter] = {}
@@ -100,14 +107,16 @@ def main() -> None:
         "image_formats": image_formats,
         "rejections": [r.__dict__ for r in rejections],
         "warnings": warnings,
+        "files_skipped": len(skipped),
+        "skipped": skipped,  # every path under a source that is not a log, and why
     }
     write_json(OUT / "ingest_report.json", report)
     if not rows:
         raise StageError(f"no usable windows in {len(jobs)} files; see {OUT / 'ingest_report.json'}")
     pq.write_table(pa.Table.from_pylist(rows), OUT / "windows.parquet")
     print(f"ingest: {len(jobs)} files ({report['mb_read']} MB) -> {len(rows)} windows in {seconds:.1f} s; "
-          f"rejected {len(rejected_files)} files and {report['windows_rejected']} windows "
-          f"(reasons in {OUT / 'ingest_report.json'})")
+          f"rejected {len(rejected_files)} files and {report['windows_rejected']} windows, skipped "
+          f"{len(skipped)} paths that are not logs (reasons in {OUT / 'ingest_report.json'})")
 
 
 if __name__ == "__main__":

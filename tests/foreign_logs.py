@@ -102,13 +102,13 @@ class Arc:
         return np.stack([x, y, (yaw + np.pi) % (2 * np.pi) - np.pi], axis=1)
 
 
-def frames(n: int, seed: int, png: bool = False) -> dict[str, list[bytes]]:
-    """n unique noise images per camera (16x12), JPEG or PNG."""
+def frames(n: int, seed: int, png: bool = False, size: tuple[int, int] = (16, 12)) -> dict[str, list[bytes]]:
+    """n unique noise images per camera (16x12 unless `size` says otherwise), JPEG or PNG."""
     rng = np.random.default_rng(seed)
     ext = ".png" if png else ".jpg"
     return {
         c: [
-            cv2.imencode(ext, rng.integers(0, 255, (12, 16, 3), dtype=np.uint8))[1].tobytes()
+            cv2.imencode(ext, rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))[1].tobytes()
             for _ in range(n)
         ]
         for c in CAMERAS
@@ -151,10 +151,11 @@ class Drive:
     seed: int = 0
     png: bool = False
     arc: Arc = field(default_factory=Arc)
+    frame_size: tuple[int, int] = (16, 12)
 
     def __post_init__(self):
         self.n = int(round(self.duration_s * 10))
-        self.images = frames(self.n, self.seed, self.png)
+        self.images = frames(self.n, self.seed, self.png, self.frame_size)
         self.camera_ns = START_NS + np.rint((self.camera_offset_s + np.arange(self.n) * 0.1) * 1e9).astype(
             np.int64
         )
@@ -164,25 +165,46 @@ class Drive:
         return int(self.camera_ns[0])
 
 
-def write_ros2(
-    path,
+def write_ros2(path, drive: Drive, pose: str = "tf", *, metadata: dict | None = None,
+               chunk_size: int = 1 << 20, **kwargs) -> None:
+    """A ROS 2 MCAP (mcap-ros2-support's writer) of `ros2_messages(drive, pose, **kwargs)`."""
+    _write_ros2_messages(path, ros2_messages(drive, pose, **kwargs), metadata, chunk_size)
+
+
+def quat3(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> dict:
+    """The quaternion of ZYX Euler angles: R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    return {
+        "x": sr * cp * cy - cr * sp * sy,
+        "y": cr * sp * cy + sr * cp * sy,
+        "z": cr * cp * sy - sr * sp * cy,
+        "w": cr * cp * cy + sr * sp * sy,
+    }
+
+
+def ros2_messages(
     drive: Drive,
     pose: str = "tf",
     *,
-    metadata: dict | None = None,
     hz: float = 20.0,
     camera_latency_s: float = 0.12,
     world: str = "map",
     vehicle: str = "base_link",
     tf_frames=None,
-    chunk_size: int = 1 << 20,
     repeat_stamp_at: int | None = None,
-) -> None:
-    """A ROS 2 MCAP: four CompressedImage topics and the ego pose as `pose`: "tf" (map->odom drifting slowly,
-    odom->base_link at `hz`, sensor mounts on /tf_static, a trailer articulation on /tf), "odometry"
-    (/odom, nav_msgs) or "pose" (/localization/pose, PoseStamped). Camera log_time lags its header stamp
-    by camera_latency_s; pose log_time by 2 ms. tf_frames=(world, odom, vehicle) renames the TF tree.
-    repeat_stamp_at: that pose repeats the previous one's stamp with other values (a recorder clock fault).
+    drift=None,
+    drift_hz: float = 1.0,
+    lift=None,
+) -> list[tuple[int, str, str, dict]]:
+    """[(log_time, topic, datatype, message dict)] of a ROS 2 drive: four CompressedImage topics and the ego
+    pose as `pose`: "tf" (map->odom drifting slowly, odom->base_link at `hz`, sensor mounts on /tf_static, a
+    trailer articulation on /tf), "odometry" (/odom, nav_msgs) or "pose" (/localization/pose, PoseStamped).
+    Camera log_time lags its header stamp by camera_latency_s; pose log_time by 2 ms. tf_frames=(world, odom,
+    vehicle) renames the TF tree. repeat_stamp_at: that pose repeats the previous one's stamp with other
+    values (a recorder clock fault). drift: t -> (x, y, yaw) of map->odom (default: linear in t), published
+    at drift_hz. lift: t -> (z, pitch, roll) of the vehicle (default: flat), its x, y, yaw unchanged.
     """
     rng = np.random.default_rng(drive.seed + 1)
     msgs = []  # (log_time, topic, datatype, message)
@@ -201,16 +223,21 @@ def write_ros2(
     if repeat_stamp_at is not None:
         stamps[repeat_stamp_at] = stamps[repeat_stamp_at - 1]
     w, o, v = tf_frames or (world, "odom", vehicle)
-    for ns, p in zip(stamps, truth, strict=True):
+    drift = drift or (lambda t: (3.0 + 0.05 * t, -2.0 + 0.02 * t, 0.3 + 0.002 * t))
+    every = int(round(hz / drift_hz))
+    for n, (ns, p) in enumerate(zip(stamps, truth, strict=True)):
         ns = int(ns)
         lt = ns + 2_000_000
         t = (ns - START_NS) / 1e9
+        z, pitch, roll = lift(t) if lift is not None else (0.0, 0.0, 0.0)
         if pose == "tf":
-            drift = (3.0 + 0.05 * t, -2.0 + 0.02 * t, 0.3 + 0.002 * t)  # map->odom, linear in t
-            local = compose(inverse(drift), tuple(p))  # odom->base_link such that map->base_link = p
-            tfs = [_tf(ns, o, v, *local), _tf(ns, v, "trailer", -0.3, 0.0, 0.1 * math.sin(t))]
-            if round(t * hz) % int(hz) == 0:  # map->odom at 1 Hz, in its own message
-                msgs.append((lt, "/tf", "tf2_msgs/msg/TFMessage", {"transforms": [_tf(ns, w, o, *drift)]}))
+            d = drift(t)  # map->odom
+            local = compose(inverse(d), tuple(p))  # odom->base_link such that map->base_link = p
+            ego = _tf(ns, o, v, *local, z=z)
+            ego["transform"]["rotation"] = quat3(local[2], pitch, roll)
+            tfs = [ego, _tf(ns, v, "trailer", -0.3, 0.0, 0.1 * math.sin(t))]
+            if n % every == 0:  # map->odom at drift_hz, in its own message
+                msgs.append((lt, "/tf", "tf2_msgs/msg/TFMessage", {"transforms": [_tf(ns, w, o, *d)]}))
             msgs.append((lt, "/tf", "tf2_msgs/msg/TFMessage", {"transforms": tfs}))
         elif pose == "odometry":
             msgs.append(
@@ -222,7 +249,10 @@ def write_ros2(
                         "header": {"stamp": _ros_stamp(ns), "frame_id": world},
                         "child_frame_id": vehicle,
                         "pose": {
-                            "pose": {"position": {"x": p[0], "y": p[1], "z": 0.0}, "orientation": quat(p[2])},
+                            "pose": {
+                                "position": {"x": p[0], "y": p[1], "z": z},
+                                "orientation": quat3(p[2], pitch, roll),
+                            },
                             "covariance": [0.0] * 36,
                         },
                         "twist": {
@@ -243,7 +273,10 @@ def write_ros2(
                     "geometry_msgs/msg/PoseStamped",
                     {
                         "header": {"stamp": _ros_stamp(ns), "frame_id": world},
-                        "pose": {"position": {"x": p[0], "y": p[1], "z": 0.0}, "orientation": quat(p[2])},
+                        "pose": {
+                            "position": {"x": p[0], "y": p[1], "z": z},
+                            "orientation": quat3(p[2], pitch, roll),
+                        },
                     },
                 )
             )
@@ -253,7 +286,7 @@ def write_ros2(
             for i, c in enumerate(CAMERAS)
         ]
         msgs.append((START_NS, "/tf_static", "tf2_msgs/msg/TFMessage", {"transforms": mounts}))
-    _write_ros2_messages(path, msgs, metadata, chunk_size)
+    return msgs
 
 
 def _write_ros2_messages(path, msgs, metadata: dict | None, chunk_size: int) -> None:
@@ -349,6 +382,11 @@ def write_ros2_copy(log, path, map_to_odom=(3.0, -2.0, 0.3), chunk_size: int = 1
     """The drive of a `RawLog` (any reader's output) as a ROS 2 MCAP with the topics of `ROS2_TF_TOPICS`:
     the same camera bytes and stamps, the pose as /tf odom->base_link under a static map->odom on
     /tf_static, and the scenario metadata record."""
+    _write_ros2_messages(path, ros2_copy_messages(log, map_to_odom), dict(log.metadata), chunk_size)
+
+
+def ros2_copy_messages(log, map_to_odom=(3.0, -2.0, 0.3)) -> list[tuple[int, str, str, dict]]:
+    """The messages of `write_ros2_copy` ([(log_time, topic, datatype, message dict)])."""
     msgs = []
     for cam in CAMERAS:
         for t, data in zip(log.camera_t[cam], log.camera_jpeg[cam], strict=True):
@@ -362,4 +400,4 @@ def write_ros2_copy(log, path, map_to_odom=(3.0, -2.0, 0.3), chunk_size: int = 1
         msgs.append((ns, "/tf", "tf2_msgs/msg/TFMessage", {"transforms": [tf]}))
     static = {"transforms": [_tf(log.t0_ns, "map", "odom", *map_to_odom)]}
     msgs.append((log.t0_ns, "/tf_static", "tf2_msgs/msg/TFMessage", static))
-    _write_ros2_messages(path, msgs, dict(log.metadata), chunk_size)
+    return msgs

@@ -145,20 +145,33 @@ class WindowConfig:
 
 @dataclass(frozen=True)
 class IngestConfig:
-    sources: dict[str, str]  # corpus (car, targeted, general, test) -> directory of MCAP files
+    # corpus (car, targeted, general, test) -> its logs: a directory (of MCAP files and ROS 2 bag
+    # directories, at any depth), one bag directory, or one log file (truckvla.logs.files)
+    sources: dict[str, str]
     topics: TopicsConfig
     window: WindowConfig
-    strict: bool  # fail the stage on the first rejected file instead of skipping it
+    # fail the stage on the first rejected file instead of skipping it; also rejects a log one of whose
+    # topics' clocks disagrees with the others' by more than clock_tolerance_s (otherwise a warning)
+    strict: bool
     workers: int  # processes; 0 = one per CPU core
     # CSV/parquet: log file name or scenario_id -> family, vehicle (truckvla.logs.scenarios); inside a source
     # directory, so that dvc reruns ingest when it changes. None: every log carries a scenario record.
     scenario_table: str | None = None
+    # header stamps vs log_time (truckvla.logs.clocks): how far a topic's stamps may step against its
+    # receive order (more: those messages are dropped and the windows needing them rejected), and a topic's
+    # clock offset differ from the log's (more: reported per topic)
+    clock_tolerance_s: float = 0.2
+    # a TF or pose sample farther than this from the line through its neighbours is a jump no vehicle
+    # drives (two publishers of one link, a relocalisation): the windows across it are rejected
+    jump_tolerance_m: float = 0.5
 
     def __post_init__(self):
         missing = {"car", "targeted", "general", "test"} - set(self.sources)
         if missing:
             raise ValueError(f"sources: missing corpora {sorted(missing)}")
         _non_negative("workers", self.workers)
+        _positive("clock_tolerance_s", self.clock_tolerance_s)
+        _positive("jump_tolerance_m", self.jump_tolerance_m)
 
 
 @dataclass(frozen=True)
@@ -488,7 +501,7 @@ class ScoreConfig:
     comfort: ComfortConfig
     tracker: TrackerConfig
     figure_windows: int  # test windows drawn in the qualitative footprint figure
-    map: MapSpec | None = None  # the Lanelet2 map of test logs whose scenario-table row names none
+    map: MapSpec | None = None  # every test log's Lanelet2 map (None: a table row's, else the world's)
     tracks: TracksSpec | None = None  # None: the SceneUpdate on ingest.topics.scene
 
     def __post_init__(self):

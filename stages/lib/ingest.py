@@ -25,7 +25,8 @@ from stages.lib import paths
 from stages.lib.common import StageError
 from stages.lib.topics import topic_map
 from truckvla.config import IngestConfig
-from truckvla.logs.mcap_reader import LogError, read_log
+from truckvla.logs.files import log_name, log_size
+from truckvla.logs.mcap_reader import Checks, LogError, read_log
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.windows import LogWindows, Rejection, make_windows
 
@@ -39,12 +40,15 @@ RETRAIN_CORPORA = ("car", "targeted", "general")  # corpora new logs may join (t
 
 
 def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[str], int]:
-    """One log -> its windows, the reader's warnings (e.g. a damaged chunk), and its size in bytes."""
+    """One log (a file or a bag directory) -> its windows, the reader's warnings (e.g. a damaged chunk),
+    and its size in bytes."""
     path, corpus, cfg = job
-    size = Path(path).stat().st_size if Path(path).is_file() else 0
+    size = log_size(path)
     scenarios = scenario_table(cfg)
+    checks = Checks(cfg.clock_tolerance_s, cfg.jump_tolerance_m, cfg.strict)
     try:
-        log = read_log(path, topic_map(cfg, scene=False), read_scene=False, scenarios=scenarios)
+        log = read_log(path, topic_map(cfg, scene=False), read_scene=False, scenarios=scenarios,
+                       checks=checks)
     except LogError as e:
         return LogWindows([], {}, [Rejection(path, str(e))]), [], size
     warnings = [f"{path}: {w}" for w in log.warnings]
@@ -54,8 +58,8 @@ def ingest_file(job: tuple[str, str, IngestConfig]) -> tuple[LogWindows, list[st
                   f"corpus {corpus!r}: move the file to ingest.sources.{hint} or fix its row")
         return LogWindows([], {}, [Rejection(path, reason)]), warnings, size
     found = make_windows(log, cfg.window, corpus, dict(cfg.topics.cameras))
-    for row in found.rows:  # the name only: where the file sits (which shard) is not part of the data
-        row["source_file"] = Path(path).name
+    for row in found.rows:  # the name only: where the log sits (which shard) is not part of the data
+        row["source_file"] = log_name(path)
     return found, warnings, size
 
 
@@ -64,7 +68,8 @@ def scenario_table(cfg: IngestConfig) -> ScenarioTable | None:
     if cfg.scenario_table is None:
         return None
     path = Path(cfg.scenario_table)
-    if not any(path.resolve().is_relative_to(Path(d).resolve()) for d in cfg.sources.values()):
+    if not any(path.resolve().is_relative_to(Path(d).resolve()) for d in cfg.sources.values()
+               if Path(d).is_dir()):
         raise StageError(f"ingest.scenario_table: {path} is outside every ingest.sources directory, so dvc "
                          "would not rerun ingest when it changes; move it into one of them")
     try:

@@ -23,29 +23,36 @@ Scenario metadata comes from the MCAP metadata record (`TopicMap.metadata`) and/
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import struct
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
 import cv2
 import numpy as np
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, Footer, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
+from truckvla.logs.bags import BagInfo, bag_info, unlisted_warnings
+from truckvla.logs.clocks import Fault, Offset, clock_steps, offset_faults
 from truckvla.logs.errors import LogError
-from truckvla.logs.messages import image_of, proto_stamp_ns, schema_name
-from truckvla.logs.poses import ego_poses
+from truckvla.logs.messages import CDR_READERS, image_of, proto_stamp_ns, schema_name
+from truckvla.logs.poses import EgoTrack, ego_poses
 from truckvla.logs.scenarios import ScenarioTable, scenario_metadata
 from truckvla.logs.topics import (
     CAMERA_SCHEMAS,
     CAMERAS,
     DEFAULT_TOPICS,
+    METADATA_KEYS,
     POSE_KINDS,
     SCENE_SCHEMA,
     TopicMap,
@@ -54,6 +61,9 @@ from truckvla.logs.topics import (
 __all__ = ["LogError", "RawLog", "SceneSnapshot", "decode_jpeg", "read_log", "scene_snapshot"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"  # a zstd frame: rosbag2's --compression-mode message payloads
+CHUNK_COMPRESSIONS = ("", "zstd", "lz4")  # what the mcap library decompresses
+_SPOOL_BYTES = 512 << 20  # a decompressed *.mcap.zstd part stays in memory up to this size
 _RECOVER_HINT = "repair it with `mcap recover` (mcap CLI) or copy it again from the recorder"
 
 
@@ -84,6 +94,16 @@ class RawLog:
     warnings: tuple[str, ...] = ()
     image_format: dict[str, str] = field(default_factory=dict)  # camera -> "jpeg" or "png"
     lost: tuple[tuple[int, int], ...] = ()  # log_time ranges (ns) of damaged chunks that were skipped
+    # z, roll, pitch at pose_t (z in the world frame, roll/pitch ZYX Euler angles); empty or all zero
+    # when the log's poses are planar
+    attitude: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    faults: tuple[Fault, ...] = ()  # stretches windows must not use (clock steps, TF jumps); ns, log clock
+    link_t: dict[str, np.ndarray] = field(default_factory=dict)  # moving TF links above the vehicle's (s)
+
+    @property
+    def has_3d(self) -> bool:
+        """Whether the poses carry a third dimension (any z, roll or pitch)."""
+        return bool(len(self.attitude)) and bool(np.any(self.attitude != 0))
 
     @property
     def duration_s(self) -> float:
@@ -105,10 +125,53 @@ class _Collected:
     )  # topic -> [(log_time, decoded)]
     error: str | None = None  # why a stream read stopped early
     lost: list[tuple[int, int, str]] = field(default_factory=list)  # damaged chunks: log_time range, why
+    lost_log: dict[str, list[int]] = field(default_factory=dict)  # topic -> log_times of lost messages
+    bag: BagInfo | None = None
+
+    def merge(self, part: _Collected, name: str, bag: Path, record: str) -> None:
+        """Append the next part of a split bag (`name`: the part's file name)."""
+        for topic, schema in part.channels.items():
+            if self.channels.setdefault(topic, schema) != schema:
+                raise LogError(bag, topic, f"part {name} carries it as {schema!r}, the parts before it as "
+                               f"{self.channels[topic]!r}: one topic must keep its type across a bag")
+        for topic, msgs in part.messages.items():
+            self.messages.setdefault(topic, []).extend(msgs)
+        for key, rec in part.metadata.items():
+            if key == record and key in self.metadata and self.metadata[key] != rec:
+                raise LogError(bag, f"metadata:{record}", f"part {name}'s '{record}' record {rec} differs "
+                               f"from the earlier parts' {self.metadata[key]}: one bag is one scenario")
+            self.metadata.setdefault(key, rec)
+        self.lost += [(a, b, f"part {name}: {why}") for a, b, why in part.lost]
+        for topic, times in part.lost_log.items():
+            self.lost_log.setdefault(topic, []).extend(times)
+        if part.error:
+            self.error = "; ".join(filter(None, [self.error, f"part {name}: {part.error}"]))
 
 
 class _NeedsStream(Exception):
     pass
+
+
+def _generic_decoder(path, channel: Channel, schema: Schema | None, factories):
+    try:
+        dec = next(filter(None, (f.decoder_for(channel.message_encoding, schema) for f in factories)), None)
+    except Exception as e:  # a broken FileDescriptorSet or message definition
+        raise LogError(
+            path,
+            channel.topic,
+            f"its {channel.message_encoding} schema "
+            f"{getattr(schema, 'name', None)!r} cannot be loaded ({type(e).__name__}: {e}); "
+            "the recorder wrote a bad schema record: re-record or re-export the log",
+        ) from e
+    if dec is None:
+        raise LogError(
+            path,
+            channel.topic,
+            f"message encoding {channel.message_encoding!r} with schema "
+            f"encoding {getattr(schema, 'encoding', None)!r} is neither protobuf nor ROS 2 "
+            "(cdr + ros2msg); convert the log (e.g. with the foxglove SDK or `mcap convert`)",
+        )
+    return dec
 
 
 def _decode_all(path, raw: list[tuple[Schema | None, Channel, Message]], out: _Collected) -> None:
@@ -117,29 +180,25 @@ def _decode_all(path, raw: list[tuple[Schema | None, Channel, Message]], out: _C
     for schema, channel, message in raw:
         dec = decoders.get(channel.id)
         if dec is None:
-            try:
-                dec = next(
-                    filter(None, (f.decoder_for(channel.message_encoding, schema) for f in factories)), None
-                )
-            except Exception as e:  # a broken FileDescriptorSet or message definition
-                raise LogError(
-                    path,
-                    channel.topic,
-                    f"its {channel.message_encoding} schema "
-                    f"{getattr(schema, 'name', None)!r} cannot be loaded ({type(e).__name__}: {e}); "
-                    "the recorder wrote a bad schema record: re-record or re-export the log",
-                ) from e
-            if dec is None:
-                raise LogError(
-                    path,
-                    channel.topic,
-                    f"message encoding {channel.message_encoding!r} with schema "
-                    f"encoding {getattr(schema, 'encoding', None)!r} is neither protobuf nor ROS 2 "
-                    "(cdr + ros2msg); convert the log (e.g. with the foxglove SDK or `mcap convert`)",
-                )
+            fast = CDR_READERS.get(schema_name(schema.name)) if schema is not None else None
+            if fast is not None and channel.message_encoding == "cdr" and schema.encoding == "ros2msg":
+                dec = _direct(fast, lambda c=channel, s=schema: _generic_decoder(path, c, s, factories))
+            else:
+                dec = _generic_decoder(path, channel, schema, factories)
             decoders[channel.id] = dec
+        data = message.data
+        if data[:4] == ZSTD_MAGIC and channel.message_encoding == "cdr":  # never a CDR header
+            try:
+                data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+            except zstandard.ZstdError as e:
+                raise LogError(
+                    path,
+                    channel.topic,
+                    f"message at log_time {message.log_time} is zstd-compressed (a --compression-mode "
+                    f"message bag) and does not decompress ({e}); copy the bag again",
+                ) from None
         try:
-            decoded = dec(message.data)
+            decoded = dec(data)
         except Exception as e:
             raise LogError(
                 path,
@@ -149,6 +208,21 @@ def _decode_all(path, raw: list[tuple[Schema | None, Channel, Message]], out: _C
                 f"{_RECOVER_HINT}",
             ) from e
         out.messages.setdefault(channel.topic, []).append((message.log_time, decoded))
+
+
+def _direct(fast, make_generic):
+    """The direct CDR reader; the generic decoder (made on first need) where it does not take the payload."""
+    generic = []
+
+    def decode(data: bytes):
+        try:
+            return fast(data)
+        except (ValueError, struct.error, UnicodeDecodeError):
+            if not generic:
+                generic.append(make_generic())
+            return generic[0](data)
+
+    return decode
 
 
 def _read_indexed(path, f: BinaryIO, wanted: set[str]) -> _Collected:
@@ -164,6 +238,7 @@ def _read_indexed(path, f: BinaryIO, wanted: set[str]) -> _Collected:
     for ch in summary.channels.values():
         sch = summary.schemas.get(ch.schema_id)
         out.channels[ch.topic] = schema_name(sch.name) if sch is not None else ""
+    _check_compression(path, {index.compression for index in summary.chunk_indexes})
     try:
         for rec in reader.iter_metadata():
             out.metadata[rec.name] = dict(rec.metadata)
@@ -176,9 +251,13 @@ def _read_indexed(path, f: BinaryIO, wanted: set[str]) -> _Collected:
             continue
         try:
             f.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
-            records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+            chunk = Chunk.read(ReadDataStream(f))
+            records = breakup_chunk(chunk, validate_crc=True)
+            if chunk.uncompressed_crc == 0:  # no CRC to catch damage: its message index must agree
+                _check_counts(f, index, records)
         except Exception as e:
             out.lost.append((index.message_start_time, index.message_end_time, f"{type(e).__name__}: {e}"))
+            _lost_times(f, summary, index, ids, out)
             continue
         for rec in records:
             if isinstance(rec, Message) and rec.channel_id in ids:
@@ -190,6 +269,54 @@ def _read_indexed(path, f: BinaryIO, wanted: set[str]) -> _Collected:
     return out
 
 
+def _check_compression(path, found: set[str]) -> None:
+    unknown = sorted(found - set(CHUNK_COMPRESSIONS))
+    if unknown:
+        raise LogError(
+            path,
+            None,
+            f"chunks compressed with {', '.join(map(repr, unknown))}, which the MCAP reader does not "
+            "decompress (it reads zstd, lz4 or uncompressed chunks); re-compress the file with `mcap "
+            "compress --compression zstd` (mcap CLI) or re-export it",
+        )
+
+
+class _CountMismatch(Exception):
+    pass
+
+
+def _check_counts(f: BinaryIO, index, records) -> None:
+    """A chunk written without a CRC (rosbags' writer, some recorders): the messages it parsed into must
+    be those its message index records count, per channel, or its bytes are damaged."""
+    counted: dict[int, int] = {}
+    for rec in records:
+        if isinstance(rec, Message):
+            counted[rec.channel_id] = counted.get(rec.channel_id, 0) + 1
+    for channel_id, offset in index.message_index_offsets.items():
+        f.seek(offset + 1 + 8 + 2)  # opcode, length, channel id
+        listed = int.from_bytes(f.read(4), "little") // 16
+        if counted.get(channel_id, 0) != listed:
+            raise _CountMismatch(
+                f"the chunk parses into {counted.get(channel_id, 0)} messages of channel {channel_id}, its "
+                f"message index lists {listed} (a chunk without CRC whose bytes are damaged)"
+            )
+
+
+def _lost_times(f: BinaryIO, summary, index, ids: set[int], out: _Collected) -> None:
+    """The log_times of a damaged chunk's messages, per topic, from its message index records (written
+    after the chunk, so usually intact); the chunk's start time for every wanted topic where not."""
+    for channel_id, offset in index.message_index_offsets.items():
+        if channel_id not in ids:
+            continue
+        topic = summary.channels[channel_id].topic
+        try:
+            f.seek(offset + 1 + 8)
+            times = [t for t, _ in MessageIndex.read(ReadDataStream(f)).records]
+        except Exception:
+            times = [index.message_start_time]
+        out.lost_log.setdefault(topic, []).extend(times)
+
+
 def _read_stream(path, f: BinaryIO, size: int, wanted: set[str]) -> _Collected:
     """Records in file order from the start, stopping at the first damaged record."""
     out = _Collected()
@@ -197,8 +324,16 @@ def _read_stream(path, f: BinaryIO, size: int, wanted: set[str]) -> _Collected:
     channels: dict[int, Channel] = {}
     raw = []
     complete = False
+    def records():
+        for rec in StreamReader(f, validate_crcs=True, record_size_limit=size, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                _check_compression(path, {rec.compression})
+                yield from breakup_chunk(rec, validate_crc=True)
+            else:
+                yield rec
+
     try:
-        for rec in StreamReader(f, validate_crcs=True, record_size_limit=size).records:
+        for rec in records():
             if isinstance(rec, Schema):
                 schemas[rec.id] = rec
             elif isinstance(rec, Channel):
@@ -213,6 +348,8 @@ def _read_stream(path, f: BinaryIO, size: int, wanted: set[str]) -> _Collected:
                 out.metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Footer):
                 complete = True
+    except LogError:
+        raise
     except Exception as e:
         out.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
     if not complete and out.error is None:
@@ -250,7 +387,16 @@ def _messages(path, c: _Collected, topic: str, what: str, key: str, schemas) -> 
     return schema, msgs
 
 
-def _poses(path, c: _Collected, tm: TopicMap, warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class Checks:
+    """How far a log's clocks and poses may stray (params ingest.clock_tolerance_s, jump_tolerance_m)."""
+
+    clock_tolerance_s: float = 0.2
+    jump_tolerance_m: float = 0.5
+    strict: bool = False  # a topic whose clock disagrees with the log's rejects the log (ingest.strict)
+
+
+def _poses(path, c: _Collected, tm: TopicMap, warnings: list[str], checks: Checks, origin: int) -> EgoTrack:
     spec = tm.pose
     schema, msgs = _messages(path, c, spec.topic, "pose", "ingest.topics.pose.topic", POSE_KINDS[spec.kind])
     static_schema, static_msgs = None, []
@@ -263,7 +409,18 @@ def _poses(path, c: _Collected, tm: TopicMap, warnings: list[str]) -> tuple[np.n
             "ingest.topics.pose.static_topic",
             POSE_KINDS["transform"],
         )
-    return ego_poses(path, spec, schema, msgs, static_schema, static_msgs, warnings)
+    return ego_poses(
+        path,
+        spec,
+        schema,
+        msgs,
+        static_schema,
+        static_msgs,
+        warnings,
+        clock_tolerance_s=checks.clock_tolerance_s,
+        jump_tolerance_m=checks.jump_tolerance_m,
+        origin_ns=origin,
+    )
 
 
 def _image_format(path, topic: str, cam: str, fmt: str) -> str:
@@ -280,21 +437,75 @@ def _image_format(path, topic: str, cam: str, fmt: str) -> str:
     )
 
 
-def _cameras(path, c: _Collected, tm: TopicMap):
-    stamps, data, formats = {}, {}, {}
+def image_kind(data: bytes) -> str | None:
+    """"jpeg" or "png" by the bytes' signature, None when they are neither."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    return None
+
+
+def _frame_kinds(path, topic: str, cam: str, images, warnings: list[str]) -> str:
+    """The camera's image format by the frames' bytes (the format field only where the bytes are neither
+    JPEG nor PNG, e.g. a damaged frame); a warning where the field says otherwise."""
+    fields = {im.format for im in images}
+    kinds, disagree = [], 0
+    for im in images:
+        kind = image_kind(im.data)
+        if kind is None:  # not an image by its bytes: the field decides (and names itself if it is wrong)
+            kind = _image_format(path, topic, cam, im.format)
+        elif kind != _field_kind(im.format):
+            disagree += 1
+        kinds.append(kind)
+    found = set(kinds)
+    if len(found) > 1:
+        raise LogError(path, topic,
+                       f"camera '{cam}' mixes {sorted(found)} frames; re-export it in one format")
+    kind = found.pop()
+    if disagree:
+        said = ", ".join(sorted(repr(f) for f in fields))
+        warnings.append(
+            f"{topic}: {disagree} of {len(images)} frames are {kind.upper()} by their bytes while their "
+            f"format field says {said}: read as {kind} (the bytes decide); fix the publisher's format field"
+        )
+    return kind
+
+
+def _field_kind(fmt: str) -> str | None:
+    fmt_l = fmt.lower()
+    return "png" if "png" in fmt_l else "jpeg" if ("jpeg" in fmt_l or "jpg" in fmt_l) else None
+
+
+@dataclass
+class _Camera:
+    stamps: np.ndarray  # ns, increasing
+    data: list[bytes]
+    kind: str
+    offset: Offset | None
+    faults: list[Fault]
+
+
+def _cameras(path, c: _Collected, tm: TopicMap, warnings: list[str], checks: Checks, origin: int):
+    out: dict[str, _Camera] = {}
     for cam in CAMERAS:
         topic = tm.camera_topic(cam)
         schema, msgs = _messages(
             path, c, topic, f"camera '{cam}'", f"ingest.topics.cameras.{cam}", CAMERA_SCHEMAS
         )
         images = [image_of(m, schema) for _, m in msgs]
-        t = np.array(
-            [
-                im.stamp_ns if tm.time_source == "header" and im.stamp_ns else lt
-                for im, (lt, _) in zip(images, msgs, strict=True)
-            ],
-            dtype=np.int64,
-        )
+        lt = np.array([t for t, _ in msgs], dtype=np.int64)
+        header = tm.time_source == "header"
+        stamps = [im.stamp_ns if header and im.stamp_ns else at for im, at in zip(images, lt, strict=True)]
+        t = np.array(stamps, dtype=np.int64)
+        offset, faults = None, []
+        if header:
+            by_receipt = np.argsort(lt, kind="stable")
+            keep, faults, offset = clock_steps(topic, lt[by_receipt], t[by_receipt], checks.clock_tolerance_s,
+                                               origin, camera=cam)
+            if not keep.all():
+                kept = np.sort(by_receipt[keep])
+                images, t = [images[i] for i in kept], t[kept]
         order = np.argsort(t, kind="stable")
         t = t[order]
         dt = np.diff(t)
@@ -307,13 +518,10 @@ def _cameras(path, c: _Collected, tm: TopicMap):
                 f"in time order); fix the recorder's clock, or set ingest.topics.pose.time_source to "
                 "'log_time' if only the header stamps are wrong",
             )
-        kinds = {_image_format(path, topic, cam, images[i].format) for i in order}
-        if len(kinds) > 1:
-            raise LogError(
-                path, topic, f"camera '{cam}' mixes {sorted(kinds)} frames; re-export it in one format"
-            )
-        stamps[cam], data[cam], formats[cam] = t, [images[i].data for i in order], kinds.pop()
-    return stamps, data, formats
+        images = [images[i] for i in order]
+        kind = _frame_kinds(path, topic, cam, images, warnings)
+        out[cam] = _Camera(t, [im.data for im in images], kind, offset, faults)
+    return out
 
 
 def scene_snapshot(msg, log_time: int = 0, time_source: str = "header") -> tuple[int, SceneSnapshot]:
@@ -373,6 +581,8 @@ def _open_problem(path: Path) -> str | None:
     except OSError as e:
         why = f"{type(e).__name__}: {e.strerror or e}"
         return f"cannot stat the file ({why}); check ingest.sources and the permissions"
+    if path.is_dir():
+        return None  # a bag directory: truckvla.logs.bags checks it
     if not path.is_file():
         return "not a regular file; remove it from the log directory"
     if st.st_size == 0:
@@ -383,8 +593,31 @@ def _open_problem(path: Path) -> str | None:
     return None
 
 
+@contextlib.contextmanager
+def _mcap_bytes(path: Path):
+    """(file object, size) of an MCAP file's bytes: the file, or a *.zstd file decompressed (in memory
+    up to _SPOOL_BYTES, then in a temporary file)."""
+    if not path.name.endswith(".zstd"):
+        with open(path, "rb") as f:
+            yield f, path.stat().st_size
+        return
+    with open(path, "rb") as raw, tempfile.SpooledTemporaryFile(max_size=_SPOOL_BYTES) as out:
+        try:
+            zstandard.ZstdDecompressor().copy_stream(raw, out)
+        except zstandard.ZstdError as e:
+            raise LogError(
+                path,
+                None,
+                f"a zstd-compressed file (rosbag2 --compression-mode file) that does not decompress ({e}): "
+                "the copy is damaged or cut short; copy it again from the recorder",
+            ) from None
+        size = out.tell()
+        out.seek(0)
+        yield out, size
+
+
 def _read(path: Path, wanted: set[str]) -> _Collected:
-    with open(path, "rb") as f:
+    with _mcap_bytes(path) as (f, size):
         head = f.read(len(MCAP_MAGIC))
         if head != MCAP_MAGIC:
             raise LogError(
@@ -398,10 +631,124 @@ def _read(path: Path, wanted: set[str]) -> _Collected:
             return _read_indexed(path, f, wanted)
         except _NeedsStream as why:
             f.seek(0)
-            c = _read_stream(path, f, path.stat().st_size, wanted)
+            c = _read_stream(path, f, size, wanted)
             if c.error is not None:
                 c.error = f"{why}; stream read stopped at: {c.error}"
             return c
+
+
+def _read_sqlite(path: Path, wanted: set[str]) -> _Collected:
+    """A sqlite3-storage bag (a bag directory, or one *.db3 file) through rosbags' reader: it undoes
+    file and message compression; each message is decoded as the MCAP path decodes it (mcap-ros2-support,
+    from the bag's message definitions, or the standard ones of rosbags' typestore where the bag has none)."""
+    out = _Collected()
+    raw: list[tuple[Schema | None, Channel, Message]] = []
+    with contextlib.ExitStack() as stack:
+        if path.is_file() and path.name.endswith(".zstd"):  # a lone file-compressed part
+            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory())) / path.name[: -len(".zstd")]
+            with _mcap_bytes(path) as (f, _), open(tmp, "wb") as dst:
+                dst.write(f.read())
+            path_read = tmp
+        else:
+            path_read = path
+        _read_sqlite_into(path, path_read, wanted, out, raw)
+    _decode_all(path, raw, out)
+    return out
+
+
+def _read_sqlite_into(path: Path, path_read: Path, wanted, out: _Collected, raw: list) -> None:
+    from rosbags.interfaces import MessageDefinitionFormat
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    store = None
+    try:
+        with Reader(path_read) as reader:
+            channels = {}
+            for conn in reader.connections:
+                out.channels.setdefault(conn.topic, schema_name(conn.msgtype))
+                if conn.topic not in wanted:
+                    continue
+                text = conn.msgdef.data if conn.msgdef.format == MessageDefinitionFormat.MSG else ""
+                if not text:  # a bag older than Iron stores no definitions: the standard ones
+                    store = store or get_typestore(Stores.LATEST)
+                    if conn.msgtype in store.types:
+                        text = store.generate_msgdef(conn.msgtype, ros_version=2)[0]
+                schema = Schema(id=conn.id, name=conn.msgtype, encoding="ros2msg", data=text.encode())
+                channel = Channel(id=conn.id, topic=conn.topic, message_encoding="cdr", metadata={},
+                                  schema_id=conn.id)
+                channels[conn.id] = (schema, channel)
+            wanted_conns = [c for c in reader.connections if c.id in channels]
+            for seq, (conn, timestamp, data) in enumerate(reader.messages(connections=wanted_conns)):
+                schema, channel = channels[conn.id]
+                message = Message(channel_id=channel.id, log_time=timestamp, data=bytes(data),
+                                  publish_time=timestamp, sequence=seq)
+                raw.append((schema, channel, message))
+    except LogError:
+        raise
+    except Exception as e:
+        raise LogError(
+            path,
+            None,
+            f"the sqlite3 bag does not read ({type(e).__name__}: {e}); check it with `ros2 bag info`, or "
+            "convert it to MCAP with `ros2 bag convert`",
+        ) from None
+
+
+def _read_bag(bag: Path, wanted: set[str], record: str) -> _Collected:
+    """Every part of a bag directory joined into one timeline (see truckvla.logs.bags)."""
+    info = bag_info(bag)
+    if info.storage == "sqlite3":
+        out = _read_sqlite(bag, wanted) if info.has_metadata else _Collected()
+        if not info.has_metadata:
+            for part in info.parts:
+                out.merge(_read_sqlite(part, wanted), part.name, bag, record)
+    else:
+        out = _Collected()
+        for part in info.parts:
+            try:
+                c = _read(part, wanted)
+            except LogError as e:
+                raise LogError(bag, e.topic, f"part {part.name}: {e.reason}") from None
+            out.merge(c, part.name, bag, record)
+    out.bag = info
+    if record not in out.metadata and set(info.custom_data) & set(METADATA_KEYS):
+        out.metadata[record] = {k: v for k, v in info.custom_data.items() if k in (*METADATA_KEYS, "corpus")}
+    elif record in out.metadata:
+        rec = out.metadata[record]
+        for key in set(info.custom_data) & set(rec) & set(METADATA_KEYS):
+            if info.custom_data[key] != rec[key]:
+                raise LogError(bag, f"metadata:{record}.{key}", f"the '{record}' record says {rec[key]!r}, "
+                               f"metadata.yaml's custom_data says {info.custom_data[key]!r}; make them agree")
+    return out
+
+
+def _collect(path: Path, wanted: set[str], record: str) -> _Collected:
+    if path.is_dir():
+        return _read_bag(path, wanted, record)
+    if path.name.endswith((".db3", ".db3.zstd")):
+        return _read_sqlite(path, wanted)
+    return _read(path, wanted)
+
+
+def _t0(c: _Collected, tm: TopicMap, cams: dict[str, _Camera], warnings: list[str]) -> int:
+    """The time origin: the earliest camera frame's stamp, counting frames lost with a damaged chunk
+    (their log_time from the chunk's message index, moved onto the camera's clock by its offset), so
+    window ids count from the log's start whatever was lost."""
+    first = int(min(int(cam.stamps[0]) for cam in cams.values()))
+    t0 = first
+    for name, cam in cams.items():
+        lost = c.lost_log.get(tm.camera_topic(name))
+        if lost:
+            shift = int(round(cam.offset.median_s * 1e9)) if cam.offset is not None else 0
+            t0 = min(t0, int(min(lost)) + shift)
+    if t0 < first:
+        warnings.append(
+            f"the first {(first - t0) / 1e9:.2f} s of camera frames were lost with a damaged chunk: the time "
+            "origin is the first frame the chunk index records (its log_time on the camera's clock), so "
+            "window ids count from the log's start"
+        )
+    return t0
 
 
 def read_log(
@@ -411,10 +758,14 @@ def read_log(
     allow_truncated: bool = True,
     read_scene: bool = True,
     scenarios: ScenarioTable | None = None,
+    checks: Checks = Checks(),
+    require_scenario: bool = True,
 ) -> RawLog:
-    """Read the cameras, poses, scenario metadata (and scene, if any) of one MCAP log.
+    """Read the cameras, poses, scenario metadata (and scene, if any) of one log: an MCAP file (or its
+    *.mcap.zstd), a rosbag2 bag directory, or a *.db3 file.
 
     scenarios: a sidecar table giving the scenario of logs without (or with an incomplete) metadata record.
+    require_scenario=False: a log without one is read all the same, with empty `metadata` (a preview).
     Raises LogError for a missing, empty, non-MCAP or unusable file (see the module docstring).
     """
     path = Path(path)
@@ -423,22 +774,33 @@ def read_log(
         raise LogError(path, None, problem)
     wanted = set(topic_map.topics) - ({topic_map.scene} if not read_scene else set())
     try:
-        c = _read(path, wanted)
+        c = _collect(path, wanted, topic_map.metadata)
     except OSError as e:
         raise LogError(
             path, None, f"cannot read the file ({type(e).__name__}: {e}); check permissions"
         ) from None
-    warnings: list[str] = []
+    warnings: list[str] = unlisted_warnings(c.bag) if c.bag is not None else []
     damage = c.error or (f"{len(c.lost)} damaged chunk(s): {c.lost[0][2]}" if c.lost else None)
     if damage and not allow_truncated:
         raise LogError(path, None, f"truncated or damaged MCAP ({damage}); {_RECOVER_HINT}")
     if c.error:
         n = sum(len(v) for v in c.messages.values())
         warnings.append(f"truncated or damaged MCAP ({c.error}): kept the {n} messages before the damage")
+    if c.bag is not None and c.bag.has_metadata:
+        for topic in sorted(wanted & set(c.bag.topics)):
+            listed, read = c.bag.topics[topic][1], len(c.messages.get(topic, ()))
+            if listed != read:
+                warnings.append(f"{topic}: metadata.yaml counts {listed} messages, the parts hold {read}")
+    origin = min((t for msgs in c.messages.values() for t, _ in msgs[:1]), default=0)
     try:
-        metadata = scenario_metadata(path, c.metadata, topic_map.metadata, scenarios, warnings)
-        cam_ns, jpeg, formats = _cameras(path, c, topic_map)
-        pose_ns, pose = _poses(path, c, topic_map, warnings)
+        try:
+            metadata = scenario_metadata(path, c.metadata, topic_map.metadata, scenarios, warnings)
+        except LogError:
+            if require_scenario:
+                raise
+            metadata = {}
+        cams = _cameras(path, c, topic_map, warnings, checks, origin)
+        ego = _poses(path, c, topic_map, warnings, checks, origin)
     except LogError as e:
         if damage:
             raise LogError(
@@ -448,7 +810,12 @@ def read_log(
                 f"be read is not usable: {_RECOVER_HINT}]",
             ) from None
         raise
-    t0 = int(min(int(v[0]) for v in cam_ns.values()))
+    offsets = [cam.offset for cam in cams.values() if cam.offset is not None] + list(ego.offsets)
+    for problem in offset_faults(offsets, checks.clock_tolerance_s):
+        if checks.strict:
+            raise LogError(path, None, f"{problem} [ingest.strict refuses a log whose clocks disagree]")
+        warnings.append(problem)
+    t0 = _t0(c, topic_map, cams, warnings)
     for start, end, why in c.lost:
         warnings.append(
             f"damaged chunk skipped ({why}): messages logged {(start - t0) / 1e9:.2f} s .. "
@@ -456,21 +823,25 @@ def read_log(
             f"them are rejected, the rest of the file is read; {_RECOVER_HINT}"
         )
     scene_t, scene = _scene(c, topic_map, t0, warnings) if read_scene else (np.zeros(0), ())
+    faults = tuple(f for cam in cams.values() for f in cam.faults) + ego.faults
     return RawLog(
         path=path,
         metadata=metadata,
-        pose_t=(pose_ns - t0) / 1e9,
-        pose=pose,
-        camera_t={cam: (v - t0) / 1e9 for cam, v in cam_ns.items()},
-        camera_jpeg=jpeg,
+        pose_t=(ego.t - t0) / 1e9,
+        pose=ego.pose,
+        camera_t={name: (cam.stamps - t0) / 1e9 for name, cam in cams.items()},
+        camera_jpeg={name: cam.data for name, cam in cams.items()},
         t0_ns=t0,
         scene_t=scene_t,
         scene=scene,
         records={k: dict(v) for k, v in c.metadata.items()},
         truncated=damage is not None,
         warnings=tuple(warnings),
-        image_format=formats,
+        image_format={name: cam.kind for name, cam in cams.items()},
         lost=tuple((start, end) for start, end, _ in c.lost),
+        attitude=ego.attitude,
+        faults=faults,
+        link_t={name: (t - t0) / 1e9 for name, t in ego.links.items()},
     )
 
 

@@ -8,6 +8,16 @@ t0 + frame_offsets_s (the latest frame at or before each instant).
 Logged pose stamps jitter, so poses are interpolated onto the grid: positions linearly, rotation
 by slerp. For the planar (yaw-only) rotation a vehicle pose carries, slerp between two yaws is
 exactly linear interpolation of the unwrapped yaw, which is what is done here.
+
+The third dimension rides beside the planar poses (`history_3d`, `future_3d`: z, roll, pitch on the same
+grid; z relative to the vehicle's at t0, roll and pitch its attitude in the world frame; `pose_3d`
+says whether the log has any, zeros otherwise). x, y, yaw are the horizontal projection whatever the
+grade, so a window's planar columns, and the action space and metrics built on them, do not change.
+
+A window is rejected, with the reason, when it needs a stretch the reader marked faulty (a clock step
+or a TF jump, `RawLog.faults`), a gap in the vehicle's pose longer than max_gap_s, a gap in any other
+moving TF link of the chain longer than max(max_gap_s, 1.5 x that link's median period), or a camera
+frame it cannot have.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ from truckvla.logs.topics import CAMERAS
 from truckvla.timebase import DT
 
 JITTER_TOLERANCE_S = 1e-3  # a frame stamped this much after its instant still counts as "at" it
+LINK_PERIODS = 1.5  # an upper TF link's gap tolerance in its own median periods (when above max_gap_s)
 
 
 @dataclass(frozen=True)
@@ -97,22 +108,72 @@ def make_windows(log, spec: WindowConfig, corpus: str, topics: dict[str, str]) -
         return LogWindows([], {}, [Rejection(file, reason)], scenario_id)
     for t0 in times:
         window_id = f"{scenario_id}@{t0:.1f}"
+        problem = _fault_in(log, t0 + offsets[0], t0 + offsets[-1], t0, spec)
+        if problem:
+            rejections.append(Rejection(file, problem, window_id))
+            continue
         gap = _max_gap_in(log.pose_t, t0 + offsets[0], t0 + offsets[-1])
         if gap > spec.max_gap_s:
             rejections.append(Rejection(file, f"pose topic has a {gap:.2f} s gap (max_gap_s "
                                         f"{spec.max_gap_s})", window_id))
+            continue
+        problem = _link_gap(log, t0 + offsets[0], t0 + offsets[-1], spec)
+        if problem:
+            rejections.append(Rejection(file, problem, window_id))
             continue
         image_ids, problem = camera_frames(log, t0, spec, scenario_id, topics, decodable)
         if problem:
             rejections.append(Rejection(file, problem, window_id))
             continue
         poses = window_poses(log, t0, spec)
-        rows.append(window_row(window_id, corpus, meta, file, t0, poses, spec, image_ids))
+        rows.append(window_row(window_id, corpus, meta, file, t0, poses, spec, image_ids,
+                               window_attitude(log, t0, spec)))
         for image_id in image_ids:
             camera, index = image_id.split("/")[-2:]
             images[image_id] = log.camera_jpeg[camera][int(index)]
     image_format = "+".join(sorted(set(log.image_format.values())))
     return LogWindows(rows, images, rejections, scenario_id, image_format)
+
+
+def _fault_in(log, start: float, end: float, t0: float, spec: WindowConfig) -> str | None:
+    """The reason of the first fault (RawLog.faults) the window [start, end] needs, or None: a pose
+    fault anywhere in its span, a camera fault where its frames are looked for."""
+    first_frame = t0 + min(spec.frame_offsets_s) - spec.max_gap_s
+    for fault in getattr(log, "faults", ()):
+        a, b = (fault.start_ns - log.t0_ns) / 1e9, (fault.end_ns - log.t0_ns) / 1e9
+        lo, hi = (start, end) if fault.camera is None else (first_frame, t0 + JITTER_TOLERANCE_S)
+        if a <= hi and b >= lo:
+            return fault.reason
+    return None
+
+
+def _link_gap(log, start: float, end: float, spec: WindowConfig) -> str | None:
+    """A gap in a moving TF link above the vehicle's that the window's span crosses, or None."""
+    for name, t in getattr(log, "link_t", {}).items():
+        if len(t) < 2:
+            continue
+        period = float(np.median(np.diff(t)))
+        allowed = max(spec.max_gap_s, LINK_PERIODS * period)
+        gap = _max_gap_in(t, start, end)
+        if gap > allowed:
+            return (f"{name} has a {gap:.2f} s gap (max_gap_s {spec.max_gap_s}; the link is published "
+                    f"every {period:.2f} s, so {allowed:.2f} s is allowed): the transform is unknown there, "
+                    "not interpolated over")
+    return None
+
+
+def window_attitude(log, t0: float, spec: WindowConfig) -> np.ndarray | None:
+    """(16 + 64, 3) z - z(t0), roll, pitch on the window's grid, or None when the log is planar."""
+    if not getattr(log, "has_3d", False):
+        return None
+    offsets = np.arange(-(spec.history - 1), spec.future + 1) * DT
+    query = np.concatenate([[t0], t0 + offsets])
+    idx = np.clip(np.searchsorted(log.pose_t, query) - 1, 0, len(log.pose_t) - 2)
+    w = ((query - log.pose_t[idx]) / (log.pose_t[idx + 1] - log.pose_t[idx]))[:, None]
+    a, b = log.attitude[idx], log.attitude[idx + 1]
+    out = a + w * (b - a)
+    out[1:, 0] -= out[0, 0]
+    return out[1:]
 
 
 def window_poses(log, t0: float, spec: WindowConfig, future: bool = True) -> np.ndarray:
@@ -146,8 +207,10 @@ def camera_frames(log, t0, spec, scenario_id, topics, decodable) -> tuple[list[s
     return image_ids, None
 
 
-def window_row(window_id, corpus, meta, file, t0, poses, spec: WindowConfig, image_ids) -> dict:
+def window_row(window_id, corpus, meta, file, t0, poses, spec: WindowConfig, image_ids,
+               attitude: np.ndarray | None = None) -> dict:
     history, future = poses[: spec.history], poses[spec.history :]
+    third = np.zeros((len(poses), 3)) if attitude is None else attitude
     return {
         "window_id": window_id,
         "scenario_id": meta["scenario_id"],
@@ -159,4 +222,7 @@ def window_row(window_id, corpus, meta, file, t0, poses, spec: WindowConfig, ima
         "history": history.astype(np.float32).ravel().tolist(),  # 16 x (x, y, yaw), row-major
         "future": future.astype(np.float32).ravel().tolist(),  # 64 x (x, y, yaw), row-major
         "image_ids": image_ids,  # camera-major: CAMERAS order, then frame_offsets_s order
+        "history_3d": third[: spec.history].astype(np.float32).ravel().tolist(),  # 16 x (z, roll, pitch)
+        "future_3d": third[spec.history :].astype(np.float32).ravel().tolist(),  # 64 x (z, roll, pitch)
+        "pose_3d": attitude is not None,  # False: the log's poses are planar, the *_3d columns zeros
     }
