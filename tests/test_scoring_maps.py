@@ -18,7 +18,7 @@ import pytest
 import shapely
 import torch
 import yaml
-from foreign_scenes import TOPICS, TRACKS, FleetDrive, table_row, write_bag, write_map, write_table
+from foreign_scenes import ORIGIN, TOPICS, TRACKS, FleetDrive, table_row, write_bag, write_map, write_table
 from safetensors.torch import save_file
 
 import stages.score
@@ -149,6 +149,18 @@ def test_autowares_tracked_objects_score_as_the_same_drives_detections(fleet):
                 assert a[key] == b[key], (name, key, a[key], b[key])
             assert math.isnan(b["device_clearance_m"])  # no device class on an Autoware topic
         assert (0.0 in [s["nc"] for s in scores["tracked_objects"]]) == moved
+
+
+def test_a_table_rows_map_overrides_score_map(fleet):
+    root, (bag, table) = fleet
+    wrong = write_map(root / "elsewhere.osm", FleetDrive().road, shift_m=4.0)
+    spec = MapSpec(str(wrong), ORIGIN, "utm")
+    loaded = load_log(bag, TOPIC_MAP, table, map_source=spec, tracks=DETECTIONS)  # the row's map wins
+    assert loaded.scene.road.source.endswith("drive_0412.osm")
+    row = dict(table.by_file[bag.name], map="")
+    with pytest.raises(SceneMissing, match=r"elsewhere\.osm.*2\.25 m off every lane"):
+        load_log(bag, TOPIC_MAP, dataclasses.replace(table, by_file={bag.name: row}), map_source=spec,
+                 tracks=DETECTIONS)
 
 
 def test_tracks_in_another_frame_than_the_poses_are_rejected_naming_both(fleet):

@@ -501,7 +501,7 @@ class ScoreConfig:
     comfort: ComfortConfig
     tracker: TrackerConfig
     figure_windows: int  # test windows drawn in the qualitative footprint figure
-    map: MapSpec | None = None  # every test log's Lanelet2 map (None: a table row's, else the world's)
+    map: MapSpec | None = None  # the Lanelet2 map of test logs whose scenario-table row names none
     tracks: TracksSpec | None = None  # None: the SceneUpdate on ingest.topics.scene
 
     def __post_init__(self):

@@ -85,18 +85,29 @@ class ScoringScene:
 
 
 def spec_of(logged: LoggedScene) -> ScenarioSpec:
-    meta = logged.metadata
+    return spec_from(logged.path, logged.metadata)
+
+
+def spec_from(path, meta: dict) -> ScenarioSpec:
+    """The world spec a synthetic log's scenario record names; SceneMissing when it names none whole."""
     missing = [k for k in ("scenario_id", "family", "vehicle", "world_seed", "duration_s") if not meta.get(k)]
     if missing:
-        raise SceneMissing(logged.path, f"the scenario record has no {', '.join(missing)}: the drivable "
-                                        "area and its closed regions are rebuilt from the world spec, "
-                                        "which needs them")
+        raise SceneMissing(path, f"the scenario record has no {', '.join(missing)}: the drivable area and "
+                                 "its closed regions are rebuilt from the world spec, which needs them")
     try:
         return ScenarioSpec(meta["scenario_id"], meta["family"], meta["vehicle"], int(meta["world_seed"]),
                             float(meta["duration_s"]))
     except ValueError as e:
-        raise SceneMissing(logged.path, f"the scenario record's world_seed/duration_s do not parse ({e})"
-                           ) from None
+        raise SceneMissing(path, f"the scenario record's world_seed/duration_s do not parse ({e})") from None
+
+
+def rebuild(path, meta: dict) -> Scenario:
+    """The layout of a synthetic log's world spec (make_scenario); SceneMissing when it cannot be."""
+    spec = spec_from(path, meta)
+    try:
+        return make_scenario(spec)
+    except ValueError as e:
+        raise SceneMissing(path, f"the world cannot rebuild scenario {spec.scenario_id}: {e}") from None
 
 
 def is_synthetic(logged: LoggedScene) -> bool:
@@ -121,11 +132,11 @@ def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray, road: RoadMap | None 
             raise SceneMissing(logged.path, f"map {e.path}: {e.reason}") from None
         kinds = logged.static_kind
         if kinds is None and is_synthetic(logged):  # the world's SceneUpdate: the spec knows the kinds
-            scn = _rebuild(logged)
+            scn = rebuild(logged.path, logged.metadata)
             kinds = _match_statics(logged, scn)
             _check_road(logged, scn)
     elif is_synthetic(logged):
-        scn = _rebuild(logged)
+        scn = rebuild(logged.path, logged.metadata)
         kinds = _match_statics(logged, scn)
         _check_road(logged, scn)
         road = _world_map(logged, scn, ego_xy)
@@ -139,15 +150,6 @@ def scoring_scene(logged: LoggedScene, ego_xy: np.ndarray, road: RoadMap | None 
     reference = road.reference(ego_xy[0]) if road is not None else shapely.LineString(ego_xy[:, :2])
     is_device = np.array([k in DEVICE_KINDS for k in kinds], dtype=bool)
     return ScoringScene(logged, road, reference, tuple(kinds), is_device, scn, has_agents, tuple(missing))
-
-
-def _rebuild(logged: LoggedScene) -> Scenario:
-    spec = spec_of(logged)
-    try:
-        return make_scenario(spec)
-    except ValueError as e:
-        raise SceneMissing(logged.path, f"the world cannot rebuild scenario {spec.scenario_id}: {e}"
-                           ) from None
 
 
 def _world_map(logged: LoggedScene, scn: Scenario, ego_xy: np.ndarray) -> RoadMap:

@@ -16,12 +16,10 @@ from truckvla.logs.topics import DEFAULT_TOPICS, TopicMap
 from truckvla.logs.windows import interpolate_poses
 from truckvla.scoring.planning_score import score_rollout, window_scene
 from truckvla.scoring.road_map import MapError, load_map, road_map
-from truckvla.scoring.scene import ScoringScene, scoring_scene, world_map_stretch
+from truckvla.scoring.scene import ScoringScene, rebuild, scoring_scene, world_map_stretch
 from truckvla.scoring.tracker import Rollout, initial_state, local_to_world, track
 from truckvla.scoring.tracks import check_scene_frame, ego_scene, read_detections
 from truckvla.world.lanelet_map import WORLD_ORIGIN, write_scenario_map
-from truckvla.world.scenarios import make_scenario
-from truckvla.world.types import ScenarioSpec
 
 LOGGED = "logged"  # the key of the logged future among a window's plans
 
@@ -37,14 +35,15 @@ def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTabl
              world_maps: Path | None = None) -> LoadedLog:
     """The log and its scoring scene; LogError (unreadable) or SceneMissing (no usable scene).
 
-    map_source: the log's Lanelet2 map (None: the scenario table row's `map`/`map_origin`, else the
-    world's map for a synthetic log, else none). world_maps: a directory the world writes a synthetic
-    log's map into (<scenario_id>.osm), read back like a fleet's (None: the world's map in memory).
+    map_source: the Lanelet2 map of every log without a scenario-table row naming its own (`map`,
+    `map_origin`); without either, the world's map for a synthetic log, else none. world_maps: a
+    directory the world writes a synthetic log's map into (<scenario_id>.osm), read back like a fleet's
+    (None: the world's map in memory).
     tracks: the agents' topic (None: the SceneUpdate on topic_map.scene)."""
     if tracks is not None and tracks.kind == "scene_update":
         topic_map = replace(topic_map, scene=tracks.topic)
     log = read_log(path, topic_map, read_scene=True, scenarios=scenarios)
-    map_source = map_source or table_map(log, scenarios)
+    map_source = table_map(log, scenarios) or map_source
     if map_source is None and world_maps is not None and log.metadata.get("world_seed"):
         map_source = world_map(log, Path(world_maps))
     road = None
@@ -69,17 +68,10 @@ def load_log(path, topic_map: TopicMap = DEFAULT_TOPICS, scenarios: ScenarioTabl
 def world_map(log: RawLog, directory: Path) -> MapSpec:
     """The Lanelet2 map of a synthetic log's scenario around its drive, written by the world into
     `directory`: the same lanes and closed areas as the in-memory map, through lanelet2's writer."""
-    meta = log.metadata
-    try:
-        spec = ScenarioSpec(meta["scenario_id"], meta["family"], meta["vehicle"], int(meta["world_seed"]),
-                            float(meta["duration_s"]))
-        scn = make_scenario(spec)
-    except (KeyError, ValueError) as e:
-        raise SceneMissing(log.path, f"the world cannot rebuild the log's scenario for its map ({e})"
-                           ) from None
-    path = directory / f"{spec.scenario_id}.osm"
+    scn = rebuild(log.path, log.metadata)
+    path = directory / f"{scn.spec.scenario_id}.osm"
     directory.mkdir(parents=True, exist_ok=True)
-    write_scenario_map(scn, path, **world_map_stretch(meta, scn, log.pose[:, :2]))
+    write_scenario_map(scn, path, **world_map_stretch(log.metadata, scn, log.pose[:, :2]))
     return MapSpec(str(path), WORLD_ORIGIN)
 
 
