@@ -175,3 +175,20 @@ def test_every_stage_records_its_numeric_environment_beside_its_device(smoke_wor
         assert recorded(path)["loaded_before"] == "none", path.relative_to(root)
     runs, _ = study_runs(root, "base", "sft", "fvs", "eval")
     assert runs and all(r.data.params.get("numerics.MKL_CBWR") == expected["MKL_CBWR"] for r in runs)
+
+
+@pytest.mark.skipif(numerics.host_isa() == "other", reason="the caps apply to x86-64 hosts with AVX2")
+def test_the_command_line_runs_a_command_with_and_without_the_caps():
+    """`python -m truckvla.numerics on|off CMD`: how docs/perf.md times bench/train.py both ways."""
+    environ = {k: v for k, v in os.environ.items() if k not in numerics.CAPS and k != numerics.PINNED}
+    show = [sys.executable, "-c", "import os; print(os.environ.get('ONEDNN_MAX_CPU_ISA', 'unset'))"]
+
+    def run(mode, **env):
+        return subprocess.run([sys.executable, "-m", "truckvla.numerics", mode, *show], cwd=REPO, text=True,
+                              capture_output=True, check=True, env={**environ, **env}).stdout.strip()
+
+    assert run("on") == "AVX2" and run("off") == "unset"
+    parent: dict[str, str] = {}
+    numerics.pin(True, parent, "avx2")
+    assert run("off", **parent) == "unset"  # a parent's pins are dropped
+    assert run("on", ONEDNN_MAX_CPU_ISA="SSE41") == "SSE41"  # a user's own value is kept

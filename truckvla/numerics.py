@@ -128,3 +128,19 @@ def applied() -> dict[str, str]:
     """The numeric environment of this process as recorded: :func:`apply`'s record, or (when it was
     never called) what the environment holds."""
     return dict(_applied) if _applied is not None else record("not applied in this process")
+
+
+def main(argv: list[str]) -> int:
+    """`python -m truckvla.numerics on|off|params CMD...`: run CMD with the caps set (on), without the
+    ones this module would set (off), or as `compute.reproducible` of ./params.yaml says (params); e.g.
+    bench/train.py both ways on one host (docs/perf.md)."""
+    if len(argv) < 2 or argv[0] not in ("on", "off", "params"):
+        print(main.__doc__, file=sys.stderr)
+        return 2
+    pin(reproducible_param(".") if argv[0] == "params" else argv[0] == "on")  # a user's variables stay
+    print("numerics: " + ", ".join(f"{k}={os.environ.get(k, 'unset')}" for k in CAPS), file=sys.stderr)
+    os.execvp(argv[1], argv[1:])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
