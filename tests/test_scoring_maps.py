@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -251,19 +250,18 @@ def test_a_missing_map_file_is_named(world_logs, tmp_path):
 
 
 def test_the_score_stage_scores_a_fleets_bags_on_their_maps_and_lists_what_each_lacks(tmp_path, monkeypatch):
-    """Three bags of one corpus: one with its map, one whose table row names none (scored without DAC,
-    listed under incomplete), one whose map is 4 m off (unscorable, with the offset); CTRV as eval's
-    method, the windows as ingest cuts them."""
+    """Three bag directories of one corpus: one with its map, one whose table row names none (scored
+    without DAC, listed under incomplete), one whose map is 4 m off (unscorable, with the offset); CTRV
+    as eval's method, the windows as ingest cuts them."""
     repo = Path(__file__).resolve().parents[1]
     src = tmp_path / "data/raw/fleet/test"
     src.mkdir(parents=True)
     rows_of_table = []
     for name, shift in (("drive_0412", 0.0), ("drive_0413", None), ("drive_0414", 4.0)):
-        bag = write_bag(tmp_path / "bags" / name, FleetDrive())
-        shutil.copy(bag, src / bag.name)  # the bag's MCAP part, read alone
+        write_bag(src / name, FleetDrive())  # a bag directory: metadata.yaml and its MCAP part
         if shift is not None:
             write_map(src / f"{name}.osm", FleetDrive().road, shift_m=shift)
-        rows_of_table.append(table_row(src / bag.name, f"{name}.osm" if shift is not None else None))
+        rows_of_table.append(table_row(src / name, f"{name}.osm" if shift is not None else None))
     table = write_table(src / "scenarios.csv", rows_of_table)
     raw = yaml.safe_load((repo / "params.yaml").read_text())
     raw["profile"] = "smoke"
@@ -276,7 +274,7 @@ def test_the_score_stage_scores_a_fleets_bags_on_their_maps_and_lists_what_each_
     p = load_params(tmp_path / "params.yaml")
     sidecar = ScenarioTable.load(table)
     rows = []
-    for path in sorted(src.glob("*.mcap")):
+    for path in sorted(p for p in src.iterdir() if p.is_dir()):
         log = read_log(path, TOPIC_MAP, read_scene=False, scenarios=sidecar)
         rows += make_windows(log, p.ingest.window, "test", dict(TOPIC_MAP.cameras)).rows
     (tmp_path / "data/windows").mkdir(parents=True)

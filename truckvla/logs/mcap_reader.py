@@ -58,7 +58,7 @@ from truckvla.logs.topics import (
     TopicMap,
 )
 
-__all__ = ["LogError", "RawLog", "SceneSnapshot", "decode_jpeg", "read_log", "scene_snapshot"]
+__all__ = ["LogError", "RawLog", "SceneSnapshot", "decode_jpeg", "read_log", "read_topic", "scene_snapshot"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"  # a zstd frame: rosbag2's --compression-mode message payloads
@@ -729,6 +729,15 @@ def _collect(path: Path, wanted: set[str], record: str) -> _Collected:
     if path.name.endswith((".db3", ".db3.zstd")):
         return _read_sqlite(path, wanted)
     return _read(path, wanted)
+
+
+def read_topic(path, topic: str, record: str = "scenario") -> tuple[str, list[tuple[int, object]], list[str]]:
+    """One more topic of a log read_log reads (an MCAP file, a bag directory, a *.db3): its schema name
+    ("" when the log has no such topic), its [(log_time, decoded message)] in log order, and every topic
+    of the log (for the error a caller writes)."""
+    c = _collect(Path(path), {topic}, record)
+    msgs = sorted(c.messages.get(topic, []), key=lambda m: m[0])
+    return c.channels.get(topic, ""), msgs, sorted(c.channels)
 
 
 def _t0(c: _Collected, tm: TopicMap, cams: dict[str, _Camera], warnings: list[str]) -> int:

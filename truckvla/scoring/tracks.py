@@ -26,11 +26,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
 from truckvla.config import TracksSpec
-from truckvla.logs.mcap_reader import RawLog
+from truckvla.logs.mcap_reader import RawLog, read_topic
 from truckvla.logs.scene import ActorTrack, LoggedScene, SceneMissing
 from truckvla.world.types import TruckGeometry
 from truckvla.world.vehicles import trailer_yaw_rate
@@ -83,35 +81,27 @@ def read_detections(log: RawLog, spec: TracksSpec, world_frame: str,
     except SceneMissing:
         raise
     except Exception as e:  # a damaged file or a message that does not decode
-        raise SceneMissing(path, f"tracks topic {spec.topic} cannot be read ({type(e).__name__}: {e}); "
-                                 "the file is damaged: repair it with `mcap recover`") from None
+        raise SceneMissing(path, f"tracks topic {spec.topic} cannot be read ({type(e).__name__}: {e})"
+                           ) from None
     return _scene(log, spec, rows, frames, world_frame)
 
 
 def _read_rows(path: Path, spec: TracksSpec, t0_ns: int, time_source: str):
+    schema, messages, topics = read_topic(path, spec.topic)
+    if not schema and not messages:
+        raise SceneMissing(path, f"no tracks topic {spec.topic} (score.tracks.topic; topics: {topics}): NC "
+                                 "and TTC need the other agents")
+    want = SCHEMAS[spec.kind]
+    if schema != want:
+        raise SceneMissing(path, f"tracks topic {spec.topic} has schema {schema!r}, not {want} "
+                                 f"(score.tracks.kind {spec.kind})")
+    objects = _detections if spec.kind == "detection3d" else _tracked_objects
     rows, frames = [], set()
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        summary = reader.get_summary()
-        channels = {c.topic: c for c in summary.channels.values()} if summary else {}
-        schemas = summary.schemas if summary else {}
-        channel = channels.get(spec.topic)
-        if channel is None:
-            raise SceneMissing(path, f"no tracks topic {spec.topic} (score.tracks.topic; topics: "
-                                     f"{sorted(channels)}): NC and TTC need the other agents")
-        schema = schemas.get(channel.schema_id)
-        want = SCHEMAS[spec.kind]
-        if schema is None or schema.name != want:
-            raise SceneMissing(path, f"tracks topic {spec.topic} has schema "
-                                     f"{getattr(schema, 'name', None)!r}, not {want} "
-                                     f"(score.tracks.kind {spec.kind})")
-        objects = _detections if spec.kind == "detection3d" else _tracked_objects
-        for _, _, message, msg in reader.iter_decoded_messages(topics=[spec.topic]):
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            ns = stamp if time_source == "header" and stamp else message.log_time
-            frames.add(msg.header.frame_id)
-            t = (ns - t0_ns) / 1e9
-            rows += [(t, *obj) for obj in objects(msg)]
+    for log_time, msg in messages:
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        ns = stamp if time_source == "header" and stamp else log_time
+        frames.add(msg.header.frame_id)
+        rows += [((ns - t0_ns) / 1e9, *obj) for obj in objects(msg)]
     return rows, frames
 
 
