@@ -9,7 +9,11 @@ and metadata.yaml). It times the ingest stage's per-log work (truckvla.logs.mcap
 truckvla.logs.windows.make_windows) on one process for all three, and the whole stage's worker pool on
 every core for the foxglove logs. Each ROS 2 kind must give the same windows at >= 0.8x foxglove's rate.
 
-Run: .venv/bin/python bench/ingest.py [--logs 24] [--rounds 3]   (it prints bench/host.py's line first)
+`--short` writes 3 logs and times 1 round (the same logs, copies, ingest and pool; fewer windows to
+average), and reports the ROS 2 floor without enforcing it (the window counts must still match).
+
+Run: .venv/bin/python bench/ingest.py [--logs 24] [--rounds 3] [--short]
+     (it prints bench/host.py's line first)
 """
 
 from __future__ import annotations
@@ -80,12 +84,15 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--logs", type=int, default=24)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--short", action="store_true", help="3 logs, 1 round: a quick check that it runs")
     args = parser.parse_args()
+    if args.short:
+        args.logs, args.rounds = 3, 1
     cfg = load_params(REPO / "params.yaml").ingest
     topics = TopicsConfig(cameras=ROS2_TF_TOPICS["cameras"], pose=PoseSpec(**ROS2_TF_TOPICS["pose"]),
                           metadata="scenario")
     ros2 = dataclasses.replace(cfg, topics=topics)
-    print(host_line())
+    print(host_line(0.1 if args.short else 0.4))
     with tempfile.TemporaryDirectory() as tmp:
         paths = write_logs(Path(tmp), args.logs)
         ros2_paths, bag_paths = [], []
@@ -110,7 +117,7 @@ def main() -> None:
             rate, kind_windows, kind_mb = rates[kind]
             print(f"ingest, 1 process, {kind:10s}: {rate:8.1f} windows/s  {kind_mb:6.1f} MB/s  "
                   f"({kind_windows} windows; {rate / fox:.2f}x foxglove, floor {FLOOR}x)")
-            if kind_windows != windows or rate < FLOOR * fox:
+            if kind_windows != windows or (rate < FLOOR * fox and not args.short):
                 failed.append(f"{kind}: {kind_windows} windows at {rate:.1f}/s")
         print("  (ROS 2 bag: split at 4 s and 8 s, --compression-mode file: 3 *.mcap.zstd parts per drive)")
         if failed:

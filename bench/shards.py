@@ -135,5 +135,6 @@ def main() -> None:
           f"({cpu_synth:.2f} CPU-s per scenario) + embed {n_windows * 16 / cpu_embed / 3600:.1f} core-h "
           f"({cpu_embed:.0f} images per CPU-s)")
 
+
 if __name__ == "__main__":
     main()
