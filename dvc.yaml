@@ -492,6 +492,7 @@ stages:
       - truckvla/contexts.py
       - truckvla/datasets.py
       - truckvla/device.py
+      - truckvla/egodriver.py
       - truckvla/evaluation.py
       - truckvla/expert.py
       - truckvla/flow.py

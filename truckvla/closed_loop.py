@@ -95,6 +95,9 @@ class Planner:
     def plan(self, obs: Observation, timings: dict[str, float]) -> np.ndarray:
         raise NotImplementedError
 
+    def finish(self) -> None:
+        """Called once when the drive ends (normally or not): a planner releases what it holds."""
+
 
 class ConstantVelocity(Planner):
     """Straight ahead at the current speed (from the history's last 0.5 s): no reading of the road."""
@@ -289,7 +292,20 @@ class ClosedLoopWorld:
     def state(self) -> np.ndarray:
         return self._state[self._k]
 
+    def ego_log(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t, poses, states) of frames 0 .. now: the times, the logged poses (x, y, yaw in the world
+        frame, as the drive's MCAP holds them) and the tracker states (STATE): the ego's own motion, what
+        any driver of the truck knows (no other agent, no road)."""
+        k = self._k + 1
+        return self._t[:k], self._pose_log[:k], self._state[:k]
+
     def run(self, planner: Planner, seed: int) -> ClosedLoopDrive:
+        try:
+            return self._run(planner, seed)
+        finally:
+            planner.finish()
+
+    def _run(self, planner: Planner, seed: int) -> ClosedLoopDrive:
         scn, n = self.scn, self.scn.n_frames
         if n <= self.start + 1:
             raise ValueError(f"{self.spec.scenario_id}: {n} frames leave no time to drive after the "
@@ -311,7 +327,7 @@ class ClosedLoopWorld:
             poses[j, : len(known)] = known
         traffic_s, traffic_d = np.zeros((n, traffic.n)), np.zeros((n, traffic.n))
         self._state = state = np.full((n, len(STATE)), np.nan)
-        pose_log = np.zeros((n, 3))
+        self._t, self._pose_log = t, (pose_log := np.zeros((n, 3)))
         images = {name: [] for name in self.rig.names}
         drive = Drive(self.spec, road, t, np.zeros((n, 4)), np.zeros(n), scn.statics, actors, dict(scn.info))
         renderer = DriveRenderer(drive, self.rig) if self.render else None

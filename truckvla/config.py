@@ -512,6 +512,40 @@ class ScoreConfig:
             raise ValueError(f"ttc_step_s: must be <= ttc_bound_s={self.ttc_bound_s}, got {self.ttc_step_s}")
 
 
+# the rig's cameras, in their order (truckvla.logs.topics.CAMERAS: that module imports this one)
+RIG_CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """An external driving policy the closed loop drives over alpasim's egodriver gRPC contract
+    (params `closed_loop.drivers.<name>`, truckvla/egodriver.py, docs/closed_loop.md)."""
+
+    address: str  # host:port (or unix:///path) of its EgodriverService
+    # the rig's camera (CAMERAS) -> the driver's logical camera id; only the cameras named are declared and
+    # sent; None = every camera under its own name; {} = none (a driver that reads egomotion only)
+    cameras: dict[str, str] | None = None
+    timeout_s: float = 10.0  # per call: a call that takes longer fails the drive ("timed out")
+    session_timeout_s: float = 60.0  # get_version and start_session, when a driver may load its model
+    retries: int = 2  # an unreachable driver (gRPC UNAVAILABLE) is called again this many times per call
+
+    def __post_init__(self):
+        if not self.address:
+            raise ValueError("address: expected host:port of the driver's EgodriverService")
+        unknown = sorted(set(self.cameras or {}) - set(RIG_CAMERAS))
+        if unknown:
+            raise ValueError(f"cameras: {unknown} are not cameras of the rig {list(RIG_CAMERAS)}")
+        for name in ("timeout_s", "session_timeout_s"):
+            _positive(name, getattr(self, name))
+        _non_negative("retries", self.retries)
+
+    @property
+    def camera_map(self) -> dict[str, str]:
+        """The rig's camera -> the driver's id, in the rig's order."""
+        given = dict.fromkeys(RIG_CAMERAS) if self.cameras is None else self.cameras
+        return {c: (given[c] or c) for c in RIG_CAMERAS if c in given}
+
+
 @dataclass(frozen=True)
 class ClosedLoopConfig:
     """Stage `closed_loop`: every method drives the test scenarios in the world (truckvla.closed_loop)."""
@@ -520,6 +554,8 @@ class ClosedLoopConfig:
     seeds: int  # noise seeds: the first n of eval.seeds, one noise draw per tick and seed
     scenarios_per_family: int  # test scenarios driven per family (the first by id); 0 = every one
     workers: int  # processes of one torch thread each (the numbers do not depend on it); 0 = one per core
+    # external drivers, each a method row after the catalog's: name -> its egodriver service
+    drivers: dict[str, DriverConfig] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         _positive("replan_hz", self.replan_hz)
@@ -530,6 +566,9 @@ class ClosedLoopConfig:
         _positive("seeds", self.seeds)
         _non_negative("scenarios_per_family", self.scenarios_per_family)
         _non_negative("workers", self.workers)
+        for name in self.drivers:
+            if not name or "/" in name:
+                raise ValueError(f"drivers: {name!r} is not a method name (a drive's directory)")
 
     @property
     def steps_per_plan(self) -> int:
@@ -805,7 +844,7 @@ def _build(tp: Any, value: Any, path: str, source: str) -> Any:
         kwargs = {}
         for name, f in fields.items():
             if name not in value:
-                if f.default is not dataclasses.MISSING:
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
                     continue
                 expected = _type_name(hints[name])
                 raise ParamsError(f"{source}: {_join(path, name)}: missing (expected {expected})")

@@ -42,6 +42,7 @@ from truckvla.closed_loop import (
     write_mcap,
 )
 from truckvla.config import Params
+from truckvla.egodriver import DriverFailure, EgodriverPlanner
 from truckvla.expert import CheckpointError
 from truckvla.logs.errors import LogError
 from truckvla.logs.files import log_files
@@ -60,7 +61,7 @@ OUT = paths.CLOSED_LOOP
 DRIVES = OUT / "drives"
 
 
-METHODS = (EXPERT_DRIVER, *(m.name for m in CATALOG))
+METHODS = (EXPERT_DRIVER, *(m.name for m in CATALOG))  # the built-in methods; method_names adds the drivers
 
 
 KEYS = (*SUBSCORES, *MEASURES, *EVENTS, "bad_plans")
@@ -76,9 +77,25 @@ def rig_of(p: Params, vehicle: str) -> CameraRig:
                                  jpeg_quality=s.jpeg_quality)
 
 
+def method_names(p: Params) -> tuple[str, ...]:
+    """The methods the stage drives: the expert, the catalog's, then params closed_loop.drivers'."""
+    clash = sorted(set(p.closed_loop.drivers) & set(METHODS))
+    if clash:
+        raise StageError(f"closed_loop.drivers: {clash} are names of built-in methods; name the driver "
+                         "otherwise")
+    return (*METHODS, *p.closed_loop.drivers)
+
+
+def driver_planners(p: Params) -> dict[str, Planner]:
+    """params closed_loop.drivers as closed-loop policies: each drives over alpasim's egodriver contract
+    (truckvla.egodriver), seeing the rig synth renders with."""
+    rig = rig_of(p, "truck")
+    return {name: EgodriverPlanner(name, cfg, rig) for name, cfg in p.closed_loop.drivers.items()}
+
+
 def planners(p: Params) -> dict[str, Planner]:
     """Every method as a closed-loop policy: models loaded as eval loads them (StageError naming the
-    stage that makes a missing or unfit one), sharing one online backbone."""
+    stage that makes a missing or unfit one), sharing one online backbone; then the external drivers."""
     backbone = build_backbone(p.embed)
     try:
         groups, _ = load_methods(backbone.dim)
@@ -89,7 +106,7 @@ def planners(p: Params) -> dict[str, Planner]:
     for group in groups:
         for name, methods in group.split().items():
             out[name] = LearnedPlanner(name, methods, encoder)
-    return {m: out[m] for m in METHODS}
+    return {**{m: out[m] for m in METHODS}, **driver_planners(p)}
 
 
 def check_backbone(p: Params) -> str:
@@ -159,7 +176,11 @@ def drive_task(job: tuple[str, object, int]) -> list[dict]:
     rows = []
     for name, planner in methods.items():
         began = time.perf_counter()
-        drive = world.run(planner, seed)
+        try:
+            drive = world.run(planner, seed)
+        except DriverFailure as e:  # the driver's drive fails; the stage goes on
+            rows.append(failed_row(name, seed, spec, e, expert_progress, time.perf_counter() - began))
+            continue
         timings = {k: 0.0 for k in PHASES} | drive.timings
         t = time.perf_counter()
         poses = np.stack([a.poses for a in drive.actors])[:, start:] if drive.actors else np.zeros((0, 0, 3))
@@ -173,11 +194,24 @@ def drive_task(job: tuple[str, object, int]) -> list[dict]:
         rows.append({"method": name, "seed": seed, "scenario_id": spec.scenario_id, "family": spec.family,
                      **scores, "bad_plans": drive.bad_plans, "ticks": len(drive.observations),
                      "expert_progress_m": expert_progress, "wall_s": time.perf_counter() - began,
-                     **{f"{k}_s": v for k, v in timings.items()}})
+                     **{f"{k}_s": v for k, v in timings.items()}, "failure": None, "failure_reason": None})
     return rows
 
 
+def failed_row(name: str, seed: int, spec, failure: DriverFailure, expert_progress: float,
+               wall: float) -> dict:
+    """The row of a drive an external driver failed (truckvla.egodriver.DriverFailure): Truck-PDMS 0, the
+    other scores and events not measured (NaN), the failure's kind and reason; no MCAP is written."""
+    nan = float("nan")
+    return {"method": name, "seed": seed, "scenario_id": spec.scenario_id, "family": spec.family,
+            **{k: nan for k in (*SUBSCORES, *MEASURES)}, "pdms": 0.0, "first_violation": "driver failure",
+            "first_violation_t": failure.t if failure.t is not None else nan, **{k: nan for k in EVENTS},
+            "bad_plans": 0, "ticks": failure.ticks, "expert_progress_m": expert_progress, "wall_s": wall,
+            **{f"{k}_s": 0.0 for k in PHASES}, "failure": failure.kind, "failure_reason": failure.reason}
+
+
 def summarize(rows, logs, seeds, not_driven, wall, n_workers, p: Params) -> dict:
+    methods = method_names(p)
     by_method = defaultdict(list)
     for r in rows:
         by_method[r["method"]].append(r)
@@ -188,12 +222,17 @@ def summarize(rows, logs, seeds, not_driven, wall, n_workers, p: Params) -> dict
             "scenarios": [spec.scenario_id for _, spec in logs],
             "seeds": seeds,
             "replan_hz": p.closed_loop.replan_hz,
-            "methods": list(METHODS),
+            "methods": list(methods),
+            "drivers": {name: {"address": d.address, "cameras": d.camera_map, "timeout_s": d.timeout_s,
+                               "retries": d.retries} for name, d in p.closed_loop.drivers.items()},
             "definition": "Truck-PDMS = NC x DAC x (5 TTC + 5 EP + 2 C) / 12 over the whole driven interval, "
                           "the traffic as it reacted (truckvla/scoring/closed_loop.py)",
         },
-        "methods": {m: method_summary(by_method[m], KEYS) for m in METHODS if m in by_method},
+        "methods": {m: method_summary(by_method[m], KEYS) for m in methods if m in by_method},
         "not_driven": not_driven,
+        "failures": [{"method": r["method"], "seed": r["seed"], "scenario_id": r["scenario_id"],
+                      "failure": r["failure"], "reason": r["failure_reason"]}
+                     for r in rows if r.get("failure")],
         "timing": {
             "wall_s": round(wall, 1),
             "workers": n_workers,

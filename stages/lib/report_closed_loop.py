@@ -61,17 +61,25 @@ def read_closed_loop() -> tuple[dict, list[dict]]:
     return json.loads(paths[0].read_text()), pq.read_table(paths[1]).to_pylist()
 
 
+BUILT_IN = (EXPERT_DRIVER, *(m.name for m in CATALOG))
+
+
 def _label(method: str) -> str:
-    return "Expert driver (reference)" if method == EXPERT_DRIVER else trajectory_style(method)[0]
+    if method == EXPERT_DRIVER:
+        return "Expert driver (reference)"
+    return trajectory_style(method)[0] if method in BUILT_IN else f"{method} (egodriver)"
 
 
 def _style(method: str) -> tuple[str, str]:
-    return ("Expert driver", "black") if method == EXPERT_DRIVER else trajectory_style(method)
+    if method == EXPERT_DRIVER:
+        return "Expert driver", "black"
+    return trajectory_style(method) if method in BUILT_IN else (f"{method} (egodriver)", "tab:gray")
 
 
 def _ordered(methods: dict) -> list[str]:
-    """The expert first, then the catalog's order."""
-    return [m for m in (EXPERT_DRIVER, *(m.name for m in CATALOG)) if m in methods]
+    """The expert first, then the catalog's order, then the external drivers (closed_loop.drivers) as
+    given."""
+    return [m for m in BUILT_IN if m in methods] + [m for m in methods if m not in BUILT_IN]
 
 
 def _cell(stat: dict | None, fmt: str) -> str:
@@ -209,7 +217,8 @@ def worst_drives(closed: list[dict]) -> dict[str, dict]:
     """{method: its worst drive's row}: the lowest Truck-PDMS, then a collision, then the larger
     closed-region + road-edge intrusion, then the first scenario id (and seed)."""
     out = {}
-    for r in sorted(closed, key=lambda r: (r["pdms"], -r["collision"],
+    driven = [r for r in closed if not r.get("failure")]  # a drive a driver failed has no MCAP to draw
+    for r in sorted(driven, key=lambda r: (r["pdms"], -r["collision"],
                                            -(r["closed_intrusion_m2"] + r["road_edge_m2"]), r["scenario_id"],
                                            r["seed"])):
         out.setdefault(r["method"], r)
@@ -295,6 +304,11 @@ def closed_loop_markdown(metrics: dict, table: str, family_table: str, result: d
     not_driven = metrics["not_driven"]
     skipped = ("Not driven: " + "; ".join(f"{n['file']}: {n['reason']}" for n in not_driven) + ".\n"
                if not_driven else "")
+    failures = metrics.get("failures") or []
+    if failures:  # external drivers (closed_loop.drivers) that could not drive: Truck-PDMS 0, no events
+        skipped += ("Failed by their driver (scored Truck-PDMS 0, the other columns not measured): "
+                    + "; ".join(f"{f['method']} on {f['scenario_id']} (seed {f['seed']}): {f['failure']}: "
+                                f"{f['reason']}" for f in failures) + ".\n")
     scenarios, n = proto["scenarios"], len(result["scenarios"])
     distinct = math.comb(2 * n - 1, n)  # different multisets of n scenarios drawn with replacement
     coarse = (f"Resampling {n} scenarios gives only {distinct} different resamples, so the (method, "

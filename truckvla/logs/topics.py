@@ -9,9 +9,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 
-from truckvla.config import PoseSpec
+from truckvla.config import RIG_CAMERAS, PoseSpec
 
-CAMERAS = ("cross_left", "front_wide", "cross_right", "front_tele")  # the rig every log must carry
+CAMERAS = RIG_CAMERAS  # the rig every log must carry: cross_left, front_wide, cross_right, front_tele
 # The values of the scenario record's family and vehicle that the study knows (others are warned about).
 FAMILIES = ("construction", "accident", "general")
 VEHICLES = ("truck", "car")
