@@ -8,8 +8,9 @@ Writes data/report/:
   footprints.png    the score stage's simulated tractor and trailer footprints over a few test scenes
   table4.md/.csv    closed-loop Truck-PDMS and events per method (data/closed_loop), the expert first
   table4_family.md/.csv  the same per scenario family
-  closed_loop.json  the rank agreement of open-loop ADE, non-reactive and closed-loop Truck-PDMS, and
-                    each method's worst closed-loop drive
+  closed_loop.json  the rank agreement of open-loop ADE, non-reactive and closed-loop Truck-PDMS, each
+                    method's worst closed-loop drive, the stated comparisons' paired Truck-PDMS
+                    differences with 95 % intervals, and what ended each method's failed drives
   closed_loop.png   each method's worst closed-loop drive, drawn from its MCAP log
   data_sweep.png    test ADE@6.4s vs training scenarios (targeted, general; +-1 std over draws)
   data_sweep.md/.csv  its table (both also logged on the sweep's parent MLflow run)
@@ -58,6 +59,8 @@ from stages.lib.report_closed_loop import (
     agreement,
     closed_loop_figure,
     closed_loop_markdown,
+    comparisons,
+    failure_causes,
     read_closed_loop,
     table4,
     table4_family,
@@ -100,12 +103,14 @@ def main() -> None:
                                   columns=["method", "seed", "scenario_id", "pdms"]).to_pylist()
     agreed = agreement(closed_metrics, closed_rows, score_windows, per_scenario)
     worst = worst_drives(closed_rows)
-    write_json(OUT / "closed_loop.json", {"agreement": agreed, "worst_drives": worst_record(worst)})
+    compared, causes = comparisons(closed_rows), failure_causes(closed_rows)
+    write_json(OUT / "closed_loop.json", {"agreement": agreed, "worst_drives": worst_record(worst),
+                                          "comparisons": compared, "failure_causes": causes})
     closed_loop_figure(worst, OUT / "closed_loop.png")
     (OUT / "report.md").write_text(
         report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
         + score_markdown(score, t3[0])
-        + closed_loop_markdown(closed_metrics, t4[0], t4_family[0], agreed)
+        + closed_loop_markdown(closed_metrics, t4[0], t4_family[0], agreed, compared, causes)
     )
     write_json(OUT / "provenance.json", {"profile": p.profile, "params_hash": params_hash(p), **git_commit()})
     tracker = Tracker(p.profile)

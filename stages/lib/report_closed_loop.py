@@ -16,11 +16,20 @@ import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 from stages.lib import paths
-from stages.lib.catalog import CATALOG, EXPERT_DRIVER, trajectory_style  # noqa: E402
+from stages.lib.catalog import (  # noqa: E402
+    CATALOG,
+    CTRV,
+    EXPERT_DRIVER,
+    FVS_MLP,
+    FVS_TRANSFORMER,
+    SFT_GENERAL,
+    SFT_TARGETED,
+    trajectory_style,
+)
 from stages.lib.common import StageError  # noqa: E402
 from stages.lib.score_figure import draw_boxes, draw_scene, frame  # noqa: E402
 from truckvla.logs.windows import interpolate_poses  # noqa: E402
-from truckvla.scoring.summary import BOOTSTRAP, rank_correlation  # noqa: E402
+from truckvla.scoring.summary import BOOTSTRAP, paired_difference, rank_correlation  # noqa: E402
 from truckvla.scoring.windows import load_log  # noqa: E402
 from truckvla.world.vehicles import footprint_boxes  # noqa: E402
 
@@ -210,6 +219,68 @@ def agreement_markdown(result: dict) -> str:
     return "\n".join(md) + "\n"
 
 
+# ------------------------------------------------------------------------- paired differences, failures
+
+
+def compared_pairs(methods) -> list[tuple[str, str]]:
+    """The closed-loop comparisons the report states: every model against CTRV, each FVS against
+    Targeted SFT, Targeted against General SFT (those of `methods` that were driven)."""
+    pairs = [(m.name, CTRV.name) for m in CATALOG if m.name != CTRV.name]
+    pairs += [(FVS_MLP.name, SFT_TARGETED.name), (FVS_TRANSFORMER.name, SFT_TARGETED.name),
+              (SFT_TARGETED.name, SFT_GENERAL.name)]
+    return [(a, b) for a, b in pairs if a in methods and b in methods]
+
+
+def comparisons(closed: list[dict], key: str = "pdms") -> list[dict]:
+    """Each stated comparison's mean difference of `key` (a - b) over the (seed, scenario) drives both
+    methods made, with its 95 % interval from resampling scenarios (a scenario's seeds stay together:
+    truckvla.scoring.summary.paired_difference), and what it says at 95 %."""
+    value = {(r["method"], r["seed"], r["scenario_id"]): r[key] for r in closed}
+    out = []
+    for a, b in compared_pairs({r["method"] for r in closed}):
+        drives = sorted((s, sc) for m, s, sc in value if m == a and (b, s, sc) in value)
+        if not drives:
+            continue
+        d = paired_difference([value[(a, *k)] for k in drives], [value[(b, *k)] for k in drives],
+                              [sc for _, sc in drives])
+        low, high = d["ci95"]
+        verdict = (f"{a} higher" if low > 0 else f"{b} higher" if high < 0 else "no difference at 95 %")
+        out.append({"a": a, "b": b, "key": key, **d, "seeds": len({s for s, _ in drives}),
+                    "verdict": verdict})
+    return out
+
+
+def failure_causes(closed: list[dict]) -> dict[str, dict[str, int]]:
+    """{method: {what ended its failed drives: count}}: a drive fails at its first violation (a collision,
+    leaving the drivable area, a device strike, ...; "driver failure" for an external driver that could
+    not drive); "clean" counts the drives without one."""
+    out: dict[str, dict[str, int]] = {}
+    for r in closed:
+        cause = r["first_violation"] or "clean"
+        out.setdefault(r["method"], {}).setdefault(cause, 0)
+        out[r["method"]][cause] += 1
+    return {m: dict(sorted(out[m].items())) for m in _ordered(out)}
+
+
+def comparisons_markdown(compared: list[dict]) -> str:
+    lines = ["| Comparison (Truck-PDMS, a − b) | difference | 95 % interval | drives | verdict |",
+             "|---|---|---|---|---|"]
+    for c in compared:
+        low, high = c["ci95"]
+        lines.append(f"| {_label(c['a'])} − {_label(c['b'])} | {c['difference']:+.3f} | [{low:+.3f}, "
+                     f"{high:+.3f}] | {c['windows']} ({c['scenarios']} scenarios × {c['seeds']} seeds) | "
+                     f"{c['verdict']} |")
+    return "\n".join(lines) + "\n"
+
+
+def causes_markdown(causes: dict[str, dict[str, int]]) -> str:
+    kinds = sorted({k for c in causes.values() for k in c if k != "clean"}) + ["clean"]
+    lines = ["| Method | " + " | ".join(kinds) + " |", "|" + "---|" * (len(kinds) + 1)]
+    for m, c in causes.items():
+        lines.append(f"| {_label(m)} | " + " | ".join(str(c.get(k, 0)) for k in kinds) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # ------------------------------------------------------------------------------------------- figure
 
 
@@ -299,7 +370,8 @@ def closed_loop_figure(worst: dict[str, dict], path: Path) -> None:
 # ----------------------------------------------------------------------------------------- markdown
 
 
-def closed_loop_markdown(metrics: dict, table: str, family_table: str, result: dict) -> str:
+def closed_loop_markdown(metrics: dict, table: str, family_table: str, result: dict,
+                         compared: list[dict] | None = None, causes: dict | None = None) -> str:
     proto = metrics["protocol"]
     not_driven = metrics["not_driven"]
     skipped = ("Not driven: " + "; ".join(f"{n['file']}: {n['reason']}" for n in not_driven) + ".\n"
@@ -326,6 +398,7 @@ progress along the road over the expert's on the same interval; comfort violatio
 comfort or stability limit. Bold marks the best model per column (progress is not ranked). {skipped}
 
 {table}
+{paired_section(compared, causes, len(proto["seeds"]))}
 ### Per family
 
 {family_table}
@@ -339,3 +412,28 @@ it is positive. {coarse}
 {agreement_markdown(result)}
 ![closed loop](closed_loop.png)
 """
+
+
+def paired_section(compared: list[dict] | None, causes: dict | None, n_seeds: int) -> str:
+    if not compared and not causes:
+        return ""
+    out = ""
+    if compared:
+        out += f"""### Paired differences
+
+Every comparison the report states, as the mean difference of closed-loop Truck-PDMS over the drives
+both methods made (same scenario, same noise seed), with a 95 % interval from resampling scenarios
+(a scenario's seeds together). {n_seeds} noise seed(s): one seed's interval holds that seed's noise
+fixed, so it does not cover the noise (the seed count is `closed_loop.seeds`).
+
+{comparisons_markdown(compared)}
+"""
+    if causes:
+        out += f"""### What ended the failed drives
+
+Drives per method by their first violation (the events of `truckvla/scoring/planning_score.py`;
+"driver failure": an external driver could not drive), and the clean ones.
+
+{causes_markdown(causes)}
+"""
+    return out
