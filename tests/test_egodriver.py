@@ -22,6 +22,7 @@ import grpc
 import numpy as np
 import pytest
 import torch
+import yaml
 from carla_driver_interface.protocol import (
     DriveResponse,
     EgodriverServiceServicer,
@@ -40,7 +41,7 @@ from stages.lib.report_closed_loop import table4, worst_drives
 from stages.lib.synth import corpus_specs, synth_one
 from truckvla.backbones import build_backbone, decode_image
 from truckvla.closed_loop import ClosedLoopWorld, CTRVPlanner, LearnedPlanner, OnlineEncoder, tick_noise
-from truckvla.config import DriverConfig, ExpertConfig, load_params
+from truckvla.config import DriverConfig, ExpertConfig, ParamsError, load_params, params_from_dict
 from truckvla.egodriver import DriverFailure, EgodriverPlanner, pose_proto, us
 from truckvla.egodriver_server import PolicyDriver
 from truckvla.expert import ActionExpert, save_expert
@@ -187,12 +188,14 @@ class Scripted(EgodriverServiceServicer):
         x0, y0 = self.pose.vec.x, self.pose.vec.y
         yaw = math.atan2(2 * self.pose.quat.w * self.pose.quat.z, 1 - 2 * self.pose.quat.z ** 2)
         n = 10 if self.fault == "wrong length" else N_FUTURE
+        step = DT / 2 if self.fault == "a finer grid" else DT
+        n = 2 * n if self.fault == "a finer grid" else n
         poses = [PoseAtTime(pose=self.pose, timestamp_us=t0)]
         for i in range(1, n + 1):
-            d = 10.0 * i * DT
+            d = 10.0 * i * step
             ahead = (x0 + d * math.cos(yaw), y0 + d * math.sin(yaw))
             x, y = (d, 0.0) if self.fault == "wrong frame" else ahead
-            stamp = t0 + us(i * DT) if not (self.fault == "non-monotone timestamps" and i == 5) else t0
+            stamp = t0 + us(i * step) if not (self.fault == "non-monotone timestamps" and i == 5) else t0
             poses.append(PoseAtTime(pose=pose_proto(x, y, yaw), timestamp_us=stamp))
         if self.fault == "wrong frame":
             poses = poses[1:]
@@ -235,11 +238,34 @@ def driver(address: str) -> DriverConfig:
     return DriverConfig(address, cameras={}, timeout_s=1.0, session_timeout_s=1.0, retries=1)
 
 
-def test_a_well_behaved_scripted_driver_drives_the_whole_scenario():
-    with ScriptedServer("none") as address:
+@pytest.mark.parametrize("grid", ["none", "a finer grid"])
+def test_a_well_behaved_scripted_driver_drives_the_whole_scenario(grid):
+    with ScriptedServer(grid) as address:
         drive = world(render=False).run(EgodriverPlanner("scripted", driver(address)), seed=0)
     assert len(drive.observations) > 10 and drive.bad_plans == 0
     assert np.isfinite(drive.state).all()
+    # its plans, 10 m/s straight ahead in the rig frame at each tick, resampled onto 0.1 s from 0.05 s
+    first = drive.plans[0]
+    x0, y0, yaw0 = drive.state[drive.start, :3]
+    along = (first[:, 0] - x0) * np.cos(yaw0) + (first[:, 1] - y0) * np.sin(yaw0)
+    assert np.allclose(along, 1.0 * np.arange(1, N_FUTURE + 1), atol=1e-3)
+
+
+def test_driver_params_are_checked_by_name():
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    for cfg, message in [({"address": "x:1", "cameras": {"rear": "cam"}}, r"drivers\.d\.cameras.*rear"),
+                         ({"address": "x:1", "retries": -1}, r"drivers\.d\.retries"),
+                         ({"address": "x:1", "timeout_s": 0}, r"drivers\.d\.timeout_s"),
+                         ({"cameras": {}}, r"drivers\.d\.address: missing")]:
+        raw["closed_loop"]["drivers"] = {"d": cfg}
+        with pytest.raises(ParamsError, match=message):
+            params_from_dict(raw, "default")
+    raw["closed_loop"]["drivers"] = {"ctrv": {"address": "x:1"}}
+    with pytest.raises(stage.StageError, match="built-in methods"):
+        stage.method_names(params_from_dict(raw, "default"))
+    assert DriverConfig("x:1", cameras={"front_wide": "camera_front_wide_120fov"}).camera_map == {
+        "front_wide": "camera_front_wide_120fov"}
+    assert list(DriverConfig("x:1").camera_map) == list(CAMERAS)
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))
