@@ -21,6 +21,7 @@ the first 1.5 s; truckvla's closed loop takes over only once the history fits an
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -77,9 +78,9 @@ class PolicyDriver(BaseDriver):
             window = self.window(session, t0)
         stamps = [t0 + (i + 1) * STEP_US for i in range(N_FUTURE)]
         if window is None:
-            v = session.speed_mps()
-            poses = [Pose.from_xyz_yaw(v * (i + 1) * DT, 0.0, 0.0, 0.0) for i in range(N_FUTURE)]
-            return DriveResult(Trajectory(stamps, poses), debug_scalars={"warmup": 1.0})
+            ahead = session.speed_mps() * DT * np.arange(1, N_FUTURE + 1)
+            plan = np.column_stack([ahead, np.zeros((N_FUTURE, 2))])
+            return DriveResult(Trajectory(stamps, planar_poses(plan)), debug_scalars={"warmup": 1.0})
         images, history = window
         with self._lock:
             n = self._plans.get(session.uuid, 0)
@@ -90,8 +91,8 @@ class PolicyDriver(BaseDriver):
             plan = self.policy.predict(images[None], history[None], noise)[0, 0].double().numpy()
         with self._lock:
             self.policy_seconds += time.perf_counter() - began
-        poses = [Pose.from_xyz_yaw(float(x), float(y), 0.0, float(yaw)) for x, y, yaw in plan]
-        return DriveResult(Trajectory(stamps, poses), debug_scalars={"warmup": 0.0, "plan": float(n)})
+        return DriveResult(Trajectory(stamps, planar_poses(plan)),
+                           debug_scalars={"warmup": 0.0, "plan": float(n)})
 
     def window(self, session: SessionState, t0: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(images uint8 [16, H, W, 3], history float32 [16, 3]) at t0, or None before it fits."""
@@ -121,4 +122,11 @@ class PolicyDriver(BaseDriver):
         return decoded, history.astype(np.float32)
 
 
-__all__ = ["PolicyDriver"]
+def planar_poses(plan: np.ndarray) -> list[Pose]:
+    """(N, 3) x, y, yaw -> Poses (z 0, yaw-only quaternions), each built once."""
+    half = plan[:, 2] / 2
+    return [Pose(np.array([x, y, 0.0]), np.array([0.0, 0.0, math.sin(h), math.cos(h)]))
+            for (x, y, _), h in zip(plan.tolist(), half.tolist(), strict=True)]
+
+
+__all__ = ["PolicyDriver", "planar_poses"]
