@@ -29,12 +29,16 @@ import yaml
 # variable -> the AVX2 cap. Each is read once, when its library loads.
 CAPS = {
     "ATEN_CPU_CAPABILITY": "avx2",  # torch's own vectorized kernels (ATen, SLEEF)
-    "MKL_CBWR": "AVX2",  # MKL's conditional numerical reproducibility: its AVX2 code path on any CPU
+    # MKL's conditional numerical reproducibility: its AVX2 branch on Intel CPUs (on AMD ones MKL runs
+    # AUTO, and only COMPATIBLE is honoured there: docs/perf.md)
+    "MKL_CBWR": "AVX2",
     "ONEDNN_MAX_CPU_ISA": "AVX2",  # oneDNN: torch's and OpenVINO's CPU plugin's own copy
     "DNNL_MAX_CPU_ISA": "AVX2",  # the same, for oneDNN releases before 2.0
-    # numpy 2.x's dispatch groups above AVX2 (X86_V3); numpy rejects names it does not dispatch, so this
-    # list follows the installed numpy (`numpy._core._multiarray_umath.__cpu_dispatch__`)
-    "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
+    # numpy's dispatch targets above AVX2: numpy >= 2.4's groups (X86_V4 ...), then older numpy's names;
+    # numpy disables those it dispatches (`numpy._core._multiarray_umath.__cpu_dispatch__`) and skips the
+    # others with an ImportWarning (ignored by default)
+    "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR AVX512F AVX512CD AVX512_KNL AVX512_KNM "
+                                "AVX512_SKX AVX512_CLX AVX512_CNL",
     "OPENBLAS_CORETYPE": "Haswell",  # numpy's and scipy's OpenBLAS: its AVX2 kernels (matmul, linalg)
 }
 PINNED = "TRUCKVLA_PINNED"  # the CAPS variables apply() set (space separated)
