@@ -500,6 +500,7 @@ stages:
       - truckvla/loop.py
       - truckvla/metrics.py
       - truckvla/numerics.py
+      - truckvla/reference_planner.py
       - truckvla/scoring
       - truckvla/seeds.py
       - truckvla/steering.py

@@ -242,6 +242,7 @@ closed_loop:             # every method drives the test scenarios in the world, 
   seeds: 1               # noise seeds: the first n of eval.seeds (one noise draw per tick, shared by the methods)
   scenarios_per_family: 0  # test scenarios driven per family, the first by id; 0 = every one
   workers: 0             # processes of one torch thread each (the numbers do not depend on it); 0 = one per core
+  reference: false       # true: also the PDM-Closed-style reference planner without foresight (a method row)
   drivers: {}            # external driving policies over alpasim's egodriver gRPC contract, each a method row:
                          # name: {address: host:port, cameras: {rig camera: driver's id}, timeout_s, retries}
                          # (docs/closed_loop.md "Drive your alpasim driver on a truck"); none by default

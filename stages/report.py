@@ -32,6 +32,7 @@ import shutil
 
 import pyarrow.parquet as pq
 
+from stages.lib.catalog import REFERENCE_PLANNER
 from stages.lib.common import params, run, write_json
 from stages.lib.report import (
     ADE,
@@ -64,6 +65,7 @@ from stages.lib.report_closed_loop import (
     read_closed_loop,
     table4,
     table4_family,
+    unavoidable_drives,
     worst_drives,
     worst_record,
 )
@@ -104,13 +106,17 @@ def main() -> None:
     agreed = agreement(closed_metrics, closed_rows, score_windows, per_scenario)
     worst = worst_drives(closed_rows)
     compared, causes = comparisons(closed_rows), failure_causes(closed_rows)
+    # drives no driver without foresight could save: only when the reference planner drove
+    unavoidable = (unavoidable_drives(closed_rows) if REFERENCE_PLANNER in closed_metrics["methods"]
+                   else None)
     write_json(OUT / "closed_loop.json", {"agreement": agreed, "worst_drives": worst_record(worst),
-                                          "comparisons": compared, "failure_causes": causes})
+                                          "comparisons": compared, "failure_causes": causes,
+                                          "unavoidable_at_take_over": unavoidable})
     closed_loop_figure(worst, OUT / "closed_loop.png")
     (OUT / "report.md").write_text(
         report_markdown(p.profile, metrics, t1[0], t2[0], claim_rows, cons, curves)
         + score_markdown(score, t3[0])
-        + closed_loop_markdown(closed_metrics, t4[0], t4_family[0], agreed, compared, causes)
+        + closed_loop_markdown(closed_metrics, t4[0], t4_family[0], agreed, compared, causes, unavoidable)
     )
     write_json(OUT / "provenance.json", {"profile": p.profile, "params_hash": params_hash(p), **git_commit()})
     tracker = Tracker(p.profile)

@@ -556,6 +556,9 @@ class ClosedLoopConfig:
     workers: int  # processes of one torch thread each (the numbers do not depend on it); 0 = one per core
     # external drivers, each a method row after the catalog's: name -> its egodriver service
     drivers: dict[str, DriverConfig] = dataclasses.field(default_factory=dict)
+    # also drive the non-privileged PDM-Closed-style reference planner (truckvla/reference_planner.py),
+    # a method row after the catalog's
+    reference: bool = False
 
     def __post_init__(self):
         _positive("replan_hz", self.replan_hz)

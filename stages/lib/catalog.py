@@ -89,6 +89,8 @@ CATALOG: tuple[Model, ...] = (CTRV, BASE, SFT_TARGETED, SFT_GENERAL, SFT_GENERAL
 BY_NAME: dict[str, Model] = {m.name: m for m in CATALOG}
 STEERED_BASE = SFT_TARGETED  # the frozen expert Stage II refines
 EXPERT_DRIVER = "expert"  # the world's own driver as a policy: the closed loop's reference row (not a model)
+# the PDM-Closed-style planner without foresight (truckvla/reference_planner.py; closed_loop.reference)
+REFERENCE_PLANNER = "pdm-reference"
 
 
 def model(name: str) -> Model:

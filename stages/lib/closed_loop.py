@@ -28,6 +28,7 @@ import torch
 
 from stages.lib import paths
 from stages.lib.catalog import CATALOG, CTRV, EXPERT_DRIVER
+from stages.lib.catalog import REFERENCE_PLANNER as REFERENCE
 from stages.lib.common import StageError, params
 from stages.lib.methods import load_methods
 from stages.lib.topics import topic_map
@@ -48,6 +49,7 @@ from truckvla.logs.errors import LogError
 from truckvla.logs.files import log_files
 from truckvla.logs.scenarios import ScenarioTable
 from truckvla.logs.scene import SceneMissing
+from truckvla.reference_planner import ReferencePlanner
 from truckvla.scoring.closed_loop import EVENTS, progress_m, score_drive
 from truckvla.scoring.planning_score import MEASURES, SUBSCORES
 from truckvla.scoring.scene import spec_of
@@ -79,11 +81,11 @@ def rig_of(p: Params, vehicle: str) -> CameraRig:
 
 def method_names(p: Params) -> tuple[str, ...]:
     """The methods the stage drives: the expert, the catalog's, then params closed_loop.drivers'."""
-    clash = sorted(set(p.closed_loop.drivers) & set(METHODS))
+    clash = sorted(set(p.closed_loop.drivers) & {*METHODS, REFERENCE})
     if clash:
         raise StageError(f"closed_loop.drivers: {clash} are names of built-in methods; name the driver "
                          "otherwise")
-    return (*METHODS, *p.closed_loop.drivers)
+    return (*METHODS, *([REFERENCE] if p.closed_loop.reference else []), *p.closed_loop.drivers)
 
 
 def driver_planners(p: Params) -> dict[str, Planner]:
@@ -106,7 +108,9 @@ def planners(p: Params) -> dict[str, Planner]:
     for group in groups:
         for name, methods in group.split().items():
             out[name] = LearnedPlanner(name, methods, encoder)
-    return {**{m: out[m] for m in METHODS}, **driver_planners(p)}
+    if p.closed_loop.reference:
+        out[REFERENCE] = ReferencePlanner(REFERENCE)
+    return {**{m: out[m] for m in method_names(p) if m in out}, **driver_planners(p)}
 
 
 def check_backbone(p: Params) -> str:
@@ -180,6 +184,8 @@ def drive_task(job: tuple[str, object, int]) -> list[dict]:
             drive = world.run(planner, seed)
         except DriverFailure as e:  # the driver's drive fails; the stage goes on
             rows.append(failed_row(name, seed, spec, e, expert_progress, time.perf_counter() - began))
+            if p.closed_loop.reference:
+                rows[-1]["unavoidable_at_take_over"] = None
             continue
         timings = {k: 0.0 for k in PHASES} | drive.timings
         t = time.perf_counter()
@@ -195,6 +201,9 @@ def drive_task(job: tuple[str, object, int]) -> list[dict]:
                      **scores, "bad_plans": drive.bad_plans, "ticks": len(drive.observations),
                      "expert_progress_m": expert_progress, "wall_s": time.perf_counter() - began,
                      **{f"{k}_s": v for k, v in timings.items()}, "failure": None, "failure_reason": None})
+        if p.closed_loop.reference:  # every row has the column (parquet's schema is the first row's)
+            rows[-1]["unavoidable_at_take_over"] = (bool(planner.unavoidable_at_take_over)
+                                                    if isinstance(planner, ReferencePlanner) else None)
     return rows
 
 

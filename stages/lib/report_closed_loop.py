@@ -22,6 +22,7 @@ from stages.lib.catalog import (  # noqa: E402
     EXPERT_DRIVER,
     FVS_MLP,
     FVS_TRANSFORMER,
+    REFERENCE_PLANNER,
     SFT_GENERAL,
     SFT_TARGETED,
     trajectory_style,
@@ -76,12 +77,16 @@ BUILT_IN = (EXPERT_DRIVER, *(m.name for m in CATALOG))
 def _label(method: str) -> str:
     if method == EXPERT_DRIVER:
         return "Expert driver (reference)"
+    if method == REFERENCE_PLANNER:
+        return "PDM-Closed-style planner (no foresight)"
     return trajectory_style(method)[0] if method in BUILT_IN else f"{method} (egodriver)"
 
 
 def _style(method: str) -> tuple[str, str]:
     if method == EXPERT_DRIVER:
         return "Expert driver", "black"
+    if method == REFERENCE_PLANNER:
+        return "PDM-style planner", "tab:brown"
     return trajectory_style(method) if method in BUILT_IN else (f"{method} (egodriver)", "tab:gray")
 
 
@@ -262,6 +267,13 @@ def failure_causes(closed: list[dict]) -> dict[str, dict[str, int]]:
     return {m: dict(sorted(out[m].items())) for m in _ordered(out)}
 
 
+def unavoidable_drives(closed: list[dict]) -> list[dict]:
+    """The drives (seed, scenario) at whose take-over no proposal of the reference planner avoids a
+    contact or leaving the map (closed_loop.reference): events no driver without foresight escapes."""
+    return [{"seed": r["seed"], "scenario_id": r["scenario_id"]} for r in closed
+            if r["method"] == REFERENCE_PLANNER and r.get("unavoidable_at_take_over")]
+
+
 def comparisons_markdown(compared: list[dict]) -> str:
     lines = ["| Comparison (Truck-PDMS, a − b) | difference | 95 % interval | drives | verdict |",
              "|---|---|---|---|---|"]
@@ -371,7 +383,8 @@ def closed_loop_figure(worst: dict[str, dict], path: Path) -> None:
 
 
 def closed_loop_markdown(metrics: dict, table: str, family_table: str, result: dict,
-                         compared: list[dict] | None = None, causes: dict | None = None) -> str:
+                         compared: list[dict] | None = None, causes: dict | None = None,
+                         unavoidable: list[dict] | None = None) -> str:
     proto = metrics["protocol"]
     not_driven = metrics["not_driven"]
     skipped = ("Not driven: " + "; ".join(f"{n['file']}: {n['reason']}" for n in not_driven) + ".\n"
@@ -398,7 +411,7 @@ progress along the road over the expert's on the same interval; comfort violatio
 comfort or stability limit. Bold marks the best model per column (progress is not ranked). {skipped}
 
 {table}
-{paired_section(compared, causes, len(proto["seeds"]))}
+{paired_section(compared, causes, len(proto["seeds"]), unavoidable)}
 ### Per family
 
 {family_table}
@@ -414,7 +427,8 @@ it is positive. {coarse}
 """
 
 
-def paired_section(compared: list[dict] | None, causes: dict | None, n_seeds: int) -> str:
+def paired_section(compared: list[dict] | None, causes: dict | None, n_seeds: int,
+                   unavoidable: list[dict] | None = None) -> str:
     if not compared and not causes:
         return ""
     out = ""
@@ -435,5 +449,11 @@ Drives per method by their first violation (the events of `truckvla/scoring/plan
 "driver failure": an external driver could not drive), and the clean ones.
 
 {causes_markdown(causes)}
+"""
+    if unavoidable is not None:
+        listed = "; ".join(f"{u['scenario_id']} (seed {u['seed']})" for u in unavoidable) or "none"
+        out += f"""Already unavoidable at the take-over (no proposal of the PDM-Closed-style planner avoids a
+contact or leaving the map): {listed}.
+
 """
     return out
