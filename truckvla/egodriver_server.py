@@ -55,6 +55,7 @@ class PolicyDriver(BaseDriver):
         self.cameras = {c: (cameras or {}).get(c, c) for c in CAMERAS}
         self._plans: dict[str, int] = {}
         self._lock = threading.Lock()
+        self._predicting = threading.Lock()  # one inference at a time: sessions share the policy's runtimes
         self.policy_seconds = 0.0  # the policy's own work (JPEG decode, encode, sample), over every drive
 
     def on_session_start(self, session: SessionState) -> None:
@@ -86,8 +87,8 @@ class PolicyDriver(BaseDriver):
             n = self._plans.get(session.uuid, 0)
             self._plans[session.uuid] = n + 1
         noise = tick_noise(session.seed, session.scene_id, n)
-        began = time.perf_counter()
-        with torch.no_grad():
+        with self._predicting, torch.no_grad():
+            began = time.perf_counter()
             plan = self.policy.predict(images[None], history[None], noise)[0, 0].double().numpy()
         with self._lock:
             self.policy_seconds += time.perf_counter() - began
