@@ -1,11 +1,6 @@
-"""The `base` stage's work (its entry module, stages/base.py, holds only main).
+"""The work of the `base` stage (the passenger-car pretrained expert -> data/models/base/).
 
-DVC stage `base`: the passenger-car pretrained expert -> data/models/base/.
-
-Trains the expert from a seeded initialization on the car corpus (car ego, car camera rig, car
-dynamics) for `base.train.steps` updates, selects on the car validation split, and also reports
-its validation ADE on truck windows (the targeted corpus's val split) for the Base-vs-SFT
-comparison. One MLflow run (model `base`).
+Its entry module, stages/base.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

@@ -1,20 +1,7 @@
-"""The `closed_loop` stage's work (its entry module, stages/closed_loop.py, holds only main).
+"""The work of the `closed_loop` stage (every method drives every test scenario in the embedded world, the
+traffic reacting to it (truckvla.closed_loop), and each drive is scored (truckvla.scoring.closed_loop)).
 
-DVC stage `closed_loop`: every method drives every test scenario in the embedded world, the traffic
-reacting to it (truckvla.closed_loop), and each drive is scored (truckvla.scoring.closed_loop).
-
-Methods: the expert driver (the world's own, as a policy: the closed loop's reference) and every model
-of stages/lib/catalog.py, each built from its own checkpoint with its own inference settings, as eval
-builds them. The frozen backbone runs online on the rendered frames (nothing from the embed cache); it
-must be the one the models were trained on. A test log is driven when the world can rebuild its
-scenario from its metadata and its camera rig is the one synth renders with (`synth` image size and
-JPEG quality); other logs (recorded drives) are listed under "not_driven" with the reason.
-
-Writes data/closed_loop/:
-  metrics.json          {"protocol", "methods": {method: {"all", "per_family"}}, "timing", "not_driven"}
-                        (DVC metrics; mean +- std over seeds of the scenario means)
-  per_scenario.parquet  one row per (method, seed, scenario): Truck-PDMS, its terms, the events, timings
-  drives/<method>/seed<s>/<scenario>.mcap   every drive as a log in the world's format
+Its entry module, stages/closed_loop.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

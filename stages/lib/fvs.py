@@ -1,22 +1,6 @@
-"""The `fvs` stage's work (its entry module, stages/fvs.py, holds only main).
+"""The work of the `fvs` stage (Stage II refinement of the frozen Targeted Truck-SFT expert).
 
-DVC stage `fvs`: Stage II refinement of the frozen Targeted Truck-SFT expert.
-
-Trains four small residual networks on the targeted corpus's train split, every one with the same
-data order, noise, optimizer and update budget (`fvs.train`), the expert frozen throughout:
-
-  FVS (MLP, Transformer)      Flow Velocity Steering: a velocity correction at every Euler step
-  FAR (MLP, Transformer)      the final-action residual: one bounded correction of the finished action
-
-(the steered models of stages/lib/catalog.py). Within an architecture both have the same
-trainable-parameter count (within 2 %, printed). Each is selected on the targeted val split by
-seeded-noise ADE@6.4s, the same noise the frozen SFT expert is validated with here, and written to
-data/models/<name>/ (model.safetensors + config.json, see truckvla.steering, with the inference
-settings it was trained with (alpha, sampler steps), and metrics.json with the SFT baseline, the
-loss curve and the timings). One MLflow run per model.
-
-Inputs: the frozen expert's directory (stage sft), plus the windows, splits and context cache every
-training stage reads (stages.lib.runs.load_inputs).
+Its entry module, stages/fvs.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

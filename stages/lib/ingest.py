@@ -1,17 +1,6 @@
-"""The `ingest` stage's work (its entry module, stages/ingest.py, holds only main).
+"""The work of the `ingest` stage (MCAP logs and ROS 2 bags -> prediction windows).
 
-DVC stage `ingest`: MCAP logs -> prediction windows.
-
-Reads every `*.mcap` under each corpus directory of `ingest.sources` (at any depth: the synth shards
-write <corpus>/shard-<k>/) through the configured topic map and writes
-  data/windows/windows.parquet          one row per window (truckvla.logs.windows.window_row)
-  data/windows/images/<corpus>.parquet  image_id -> JPEG bytes of every referenced frame
-  data/windows/ingest_report.json       files read, windows made, every rejection with its reason
-A bad file or window is rejected with a reason and the rest goes on; the stage fails only when
-nothing usable remains, or on the first rejection when `ingest.strict` is set. Files are read sorted
-by file name (then path) per corpus, and a window records its log's file name (`source_file`), not its
-directory, so the table does not depend on the shard count. A scenario_id or file name seen before in
-the corpus keeps its first file and rejects the later ones.
+Its entry module, stages/ingest.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

@@ -1,29 +1,7 @@
-"""The `report` stage's work (its entry module, stages/report.py, holds only main).
+"""The work of the `report` stage (the paper's tables, the data-sweep figure and the claims, from eval and
+sweep).
 
-DVC stage `report`: the paper's tables, the data-sweep figure and the claims, from eval and sweep.
-
-Writes data/report/:
-  table1.md/.csv    K_cand = 1 ADE@1/3/6.4s, FDE@6.4s and the oracle best-of-16 minADE/minFDE
-  table2.md/.csv    lateral and longitudinal ADE@6.4s, final heading error
-  table3.md/.csv    Truck-PDMS and its sub-scores (data/score), with the ADE-vs-PDMS rank correlation
-                    and the paper's claims on Truck-PDMS in report.md
-  footprints.png    the score stage's simulated tractor and trailer footprints over a few test scenes
-  table4.md/.csv    closed-loop Truck-PDMS and events per method (data/closed_loop), the expert first
-  table4_family.md/.csv  the same per scenario family
-  closed_loop.json  the rank agreement of open-loop ADE, non-reactive and closed-loop Truck-PDMS, and
-                    each method's worst closed-loop drive
-  closed_loop.png   each method's worst closed-loop drive, drawn from its MCAP log
-  data_sweep.png    test ADE@6.4s vs training scenarios (targeted, general; +-1 std over draws)
-  data_sweep.md/.csv  its table (both also logged on the sweep's parent MLflow run)
-  qualitative.png   front camera frame and bird's-eye trajectories of a few test windows
-  consistency.json  per-scenario wins (SFT vs Base, FVS vs SFT) and mean reduction per family
-  claims.json       the paper-vs-this-run claims
-  provenance.json   the git commit, profile and params hash the report was made at
-  report.md         all of it in one page
-Every number comes from data/eval/metrics.json, data/eval/per_scenario.parquet,
-data/sweep/*/metrics.json, data/score/metrics.json and per_window.parquet, and data/closed_loop; none
-is typed by hand (the paper's are params
-`report.paper`). The report is logged to the MLflow run `study`.
+Its entry module, stages/report.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

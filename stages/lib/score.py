@@ -1,20 +1,7 @@
-"""The `score` stage's work (its entry module, stages/score.py, holds only main).
+"""The work of the `score` stage (Truck-PDMS (truckvla.scoring) of every evaluated rollout in its logged test
+scene).
 
-DVC stage `score`: Truck-PDMS (truckvla.scoring) of every evaluated rollout in its logged test scene.
-
-Each test window's plans are simulated for 6.4 s (tracker on the world's tractor-semitrailer model,
-non-reactive agents) and scored from the tractor and trailer footprints: the logged future (the
-reference; every test window), CTRV and every model's K_cand = 1 trajectory of every eval seed that
-data/eval/trajectories.safetensors holds (keys "<model>@seed<s>"; a file with only "<model>" keys,
-eval's seed-0 examples, is scored as the first eval seed alone and metrics.json says so).
-
-Writes data/score/:
-  metrics.json        {"protocol", "sanity", "methods": {method: {"all", "per_family"}}, "correlation",
-                      "claims", "unscorable", "wall_s", ...} (DVC metrics; mean +- std over seeds)
-  per_window.parquet  one row per (method, seed, window): sub-scores, measures, first violation, ADE
-  footprints.png      the qualitative figure: simulated footprints of Base, SFT and FVS over the scene
-Logs without scene ground truth (recorded drives) are listed under "unscorable" with the reason; their
-windows are not scored. A plan with non-finite waypoints is listed under "unscorable_plans".
+Its entry module, stages/score.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

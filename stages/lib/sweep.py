@@ -1,19 +1,6 @@
-"""The `sweep` stage's work (its entry module, stages/sweep.py, holds only main).
+"""The work of the `sweep` stage (one data-efficiency member per (source, budget, draw)).
 
-DVC stage `sweep` (a matrix): one data-efficiency member per (source, budget, draw).
-
-  python -m stages.sweep SOURCE BUDGET DRAW
-
-trains SFT from Base on draw DRAW of the BUDGET-scenario subset of SOURCE's train split (the split
-manifest's budgets), with the profile's common update budget `sft.train` unchanged and selection on
-SOURCE's val split, then scores the selected weights on the test corpus with the eval protocol's
-windows and seeds at K_cand = 1. Writes data/sweep/SOURCE-BUDGET-DRAW/ (model + metrics.json with the
-training summary and "test": {metric: {"mean", "std"}}). One MLflow run per member, nested under the
-sweep's parent run (explicit parent id, created once by whichever member comes first).
-
-dvc.yaml builds the matrix from the base split.sources and split.budgets; a profile may sweep a subset
-of those budgets, and a member outside the active profile only records that it was skipped. Members
-are independent: `make study` and the Prefect study flow run them side by side, one torch thread each.
+Its entry module, stages/sweep.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

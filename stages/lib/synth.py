@@ -1,16 +1,7 @@
-"""The `synth` stage's work (its entry module, stages/synth.py, holds only main).
+"""The work of the `synth` stage (shard k of the embedded default's drive logs ->
+data/raw/synth/<corpus>/shard-<k>/<scenario>.mcap).
 
-DVC stage `synth@<k>`: shard k of the embedded default's drive logs ->
-data/raw/synth/<corpus>/shard-<k>/<scenario>.mcap.
-
-`python -m stages.synth <k>` simulates, renders (by its vehicle's camera rig) and writes as one MCAP
-log each scenario whose shard is k (truckvla.sharding.shard_of over the top-level `shards`), in
-parallel over processes, and writes data/raw/synth/shards/shard-<k>/:
-  samples.json   every drive's world-validation samples (truckvla.world.validation.drive_samples)
-  report.json    scenarios per corpus, images, bytes, seconds of this shard
-which the `synth_report` stage merges. Everything derives from `synth.base_seed` and the scenario
-(`ScenarioSpec.seed`), so a log's bytes do not depend on the shard count or on which process wrote it.
-With `synth.enabled: false` (real logs configured) it writes only empty directories.
+Its entry module, stages/synth.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations

@@ -1,13 +1,7 @@
-"""The `synth_report` stage's work (its entry module, stages/synth_report.py, holds only main).
+"""The work of the `synth_report` stage (the synth shards' reports and samples -> one report over every
+drive).
 
-DVC stage `synth_report`: the synth shards' reports and samples -> one report over every drive.
-
-Reads data/raw/synth/shards/shard-<k>/{report,samples}.json of every shard 0..n-1 (the top-level
-`shards`) and writes
-  data/raw/synth/world_validation.json/.png  what separates the truck from the car in the generated
-                                             drives (truckvla.world.validation), over all shards
-  data/raw/synth/synth_report.json           scenarios per corpus, images, MB, and each shard's seconds
-The drives are merged sorted by scenario_id, so both files are the same for any shard count.
+Its entry module, stages/synth_report.py, holds main and says what the stage reads and writes.
 """
 
 from __future__ import annotations
