@@ -428,7 +428,7 @@ stages:
     metrics:
       - data/eval/metrics.json
 
-  score:                   # Truck-PDMS of every evaluated rollout in its logged test scene (README "Truck-PDMS")
+  score:                   # Truck-PDMS of every evaluated rollout in its logged test scene (docs/truck_pdms.md)
     cmd: python -m stages.score
     deps:
       - stages/__init__.py
@@ -465,7 +465,7 @@ stages:
     metrics:
       - data/score/metrics.json
 
-  closed_loop:             # every method drives the test scenarios in the world, the traffic reacting (README "Closed loop")
+  closed_loop:             # every method drives the test scenarios in the world, the traffic reacting (docs/closed_loop.md)
     cmd: python -m stages.closed_loop
     deps:
       - stages/__init__.py

@@ -1,7 +1,7 @@
 """Frozen encoders behind one small interface (truckvla.backbones.base.FrozenBackbone).
 
 ``BACKBONES`` maps a params name (``embed.backbone``) to a builder taking the `embed` config; add an
-adapter by registering it here (README, "Backbones").
+adapter by registering it here (docs/backbones.md).
 """
 
 from __future__ import annotations
