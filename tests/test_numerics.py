@@ -157,7 +157,7 @@ def test_every_stage_records_its_numeric_environment_beside_its_device(smoke_wor
     from truckvla.cache import active_cache_dirs
 
     root = smoke_workspace
-    expected = numerics.pin(True, {}, numerics.host_isa())  # what a stage of this host sets
+    expected = numerics.pin(True, dict(os.environ), numerics.host_isa())  # what a stage run from here sets
 
     def recorded(path):
         payload = json.loads(path.read_text())
