@@ -165,7 +165,8 @@ def test_every_stage_records_its_numeric_environment_beside_its_device(smoke_wor
 
     files = [d / "embed_report.json" for d in active_cache_dirs(root / paths.CACHE)]
     files += sorted((root / paths.MODELS).glob("*/metrics.json"))
-    files += [m for m in (root / paths.SWEEP).glob("*/metrics.json") if "skipped" not in m.read_text()]
+    members = sorted((root / paths.SWEEP).glob("*/metrics.json"))
+    files += [m for m in members if "skipped" not in json.loads(m.read_text())]
     files += [root / paths.EVAL_METRICS, root / paths.SCORE_METRICS]
     files += [root / paths.CLOSED_LOOP / "metrics.json"]
     assert len(files) > 15
