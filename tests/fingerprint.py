@@ -5,7 +5,8 @@ score, closed loop), with the host and library versions it was made with (issue 
 A study's JSON results also hold its wall times and the host it ran on, which differ from run to run;
 the fingerprint hashes their numbers: every number of the file by its key path, without the HOST_KEYS
 (at any depth), as sorted JSON. A new text or list field does not move it; a new number, a renamed one
-or any changed bit does. Checkpoints are hashed as they are (safetensors: the tensors and the spec).
+or any changed bit does. Safetensors files (the embed cache, checkpoints) are hashed by their tensors
+and metadata in sorted order, other files by their bytes.
 
   .venv/bin/python tests/fingerprint.py ROOT           compare the smoke study at ROOT with the file
   .venv/bin/python tests/fingerprint.py ROOT --update  write the file from the study at ROOT
@@ -68,9 +69,26 @@ def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def file_sha256(path: Path) -> str:
+    """A file's bytes; a safetensors file's tensors and metadata in sorted order (its header's key order
+    is how it was written, not what it holds)."""
+    if path.suffix != ".safetensors":
+        return sha256(path.read_bytes())
+    from safetensors import safe_open
+
+    h = hashlib.sha256()
+    with safe_open(str(path), "np") as f:
+        h.update(json.dumps(f.metadata() or {}, sort_keys=True).encode())
+        for name in sorted(f.keys()):
+            tensor = f.get_tensor(name)
+            h.update(f"{name} {tensor.dtype} {tensor.shape}".encode())
+            h.update(tensor.tobytes())
+    return h.hexdigest()
+
+
 def tree_sha256(root: Path, pattern: str) -> str:
     files = sorted(p for p in root.rglob(pattern) if p.is_file())
-    listing = "".join(f"{p.relative_to(root)} {sha256(p.read_bytes())}\n" for p in files)
+    listing = "".join(f"{p.relative_to(root)} {file_sha256(p)}\n" for p in files)
     return sha256(listing.encode()) if files else "missing"
 
 
@@ -79,7 +97,7 @@ def hashes(root: Path) -> dict[str, str]:
     bytes), CHECKPOINTS' bytes, RESULTS' numbers."""
     out = {f"{tree}/{pattern}": tree_sha256(root / tree, pattern) for tree, pattern in TREES.items()}
     for name in CHECKPOINTS:
-        out[name] = sha256((root / name).read_bytes()) if (root / name).is_file() else "missing"
+        out[name] = file_sha256(root / name) if (root / name).is_file() else "missing"
     for name in RESULTS:
         found = (root / name).is_file()
         out[name] = sha256(json.dumps(numbers(root / name), sort_keys=True).encode()) if found else "missing"
