@@ -12,7 +12,9 @@ import os
 import shutil
 
 import fingerprint as fp
+import numpy as np
 import pytest
+from safetensors.numpy import save_file
 
 
 def test_the_smoke_study_matches_the_committed_fingerprint(smoke_study):
@@ -45,12 +47,16 @@ def tiny_study(tmp_path):
         (root / name).write_text(json.dumps({"methods": {"sft": {"ade@6.4s": {"mean": 2.5 + i}}},
                                                  "protocol": {"device": "cpu (A)", "seeds": [0, 1]},
                                                  "wall_s": 12.5}))
-    for name in fp.CHECKPOINTS:
+    for i, name in enumerate(fp.CHECKPOINTS):
         (root / name).parent.mkdir(parents=True, exist_ok=True)
-        (root / name).write_bytes(name.encode())
+        save_file({"w": np.full(3, i, np.float32)}, str(root / name), metadata={"spec": name})
     for tree, pattern in fp.TREES.items():
         (root / tree / "shard-0").mkdir(parents=True, exist_ok=True)
-        (root / tree / "shard-0" / pattern.replace("*", "x")).write_bytes(tree.encode())
+        path = root / tree / "shard-0" / pattern.replace("*", "x")
+        if path.suffix == ".safetensors":
+            save_file({"z": np.zeros(2, np.float16)}, str(path), metadata={"a": "1", "b": "2"})
+        else:
+            path.write_bytes(tree.encode())
     return root
 
 
@@ -64,9 +70,13 @@ def test_host_and_timing_keys_do_not_count_but_every_number_does(tiny_study, tmp
     payload["wall_s"], payload["protocol"]["device"] = 99.0, "cpu (B)"  # another host, another speed
     metrics.write_text(json.dumps(payload, indent=2))
     assert fp.differences(expected, other) == []
+    cache = next(p for p in other.rglob("x.safetensors"))
+    save_file({"z": np.zeros(2, np.float16)}, str(cache), metadata={"b": "2", "a": "1"})  # header order
+    assert fp.differences(expected, other) == []
     payload["methods"]["sft"]["ade@6.4s"]["mean"] = 2.5000001
     metrics.write_text(json.dumps(payload))
-    (other / fp.CHECKPOINTS[1]).write_bytes(b"other weights")
+    save_file({"w": np.full(3, 1.0000001, np.float32)}, str(other / fp.CHECKPOINTS[1]),
+              metadata={"spec": fp.CHECKPOINTS[1]})
     lines = fp.differences(expected, other)
     assert lines[0].startswith(f"{fp.CHECKPOINTS[1]}: sha256 ") and lines[1].startswith(f"{fp.HEADLINE}: ")
     assert "methods.sft.ade@6.4s.mean: 2.5 -> 2.5000001" in "\n".join(lines)
