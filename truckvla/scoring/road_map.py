@@ -25,6 +25,7 @@ import numpy as np
 import shapely
 
 from truckvla.config import MapSpec
+from truckvla.logs.scene import SceneMissing
 
 DRIVABLE_SUBTYPES = ("highway", "road")  # Lanelet2 lanelet subtypes a truck's plan may use
 CLOSED_SUBTYPES = ("closed", "keepout", "construction")  # area subtypes closed to traffic
@@ -33,15 +34,8 @@ CLOSED_SUBTYPES = ("closed", "keepout", "construction")  # area subtypes closed 
 ALIGN_TOLERANCE_M = 0.5
 
 
-class MapError(ValueError):
-    """The map cannot be used for this log: `path` and why (with the measured fault)."""
-
-    def __init__(self, path, reason: str):
-        self.path, self.reason = str(path), reason
-        super().__init__(f"{path}: {reason}")
-
-    def __reduce__(self):
-        return (type(self), (self.path, self.reason))
+class MapError(SceneMissing):
+    """The map cannot be used for this log: `path` (the map) and why, with the measured fault."""
 
 
 @dataclass(frozen=True)
