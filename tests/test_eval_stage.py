@@ -30,6 +30,7 @@ from stages.lib.catalog import model
 from stages.lib.common import StageError
 from stages.lib.mlflow_scores import EVAL_ONLY_STAGE, metrics_on_test
 from truckvla.config import load_params
+from truckvla.device import torch_threads
 from truckvla.metrics import ORACLE_METRIC_KEYS, WINDOW_METRIC_KEYS, ci95
 
 EXPERIMENT = "test-eval-stage"  # the runs of this file's own stage calls
@@ -347,7 +348,7 @@ def test_a_model_is_evaluated_with_its_own_alpha_and_the_report_says_params_diff
     written = load_file(str(tmp_path / "data/eval/trajectories.safetensors"))
     for name in trained:
         fvs, _ = load_steering(tmp_path / "data/models" / name)
-        with stages.lib.eval.torch_threads(1):
+        with torch_threads(1):
             half, one = (ExpertMethods(sft, steered={name: fvs}, alphas={name: a}).predict(
                 test, inputs.cache, noise)[name][:, 0] for a in (0.5, 1.0))
         assert torch.allclose(written[name], half, atol=1e-5), name
