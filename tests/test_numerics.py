@@ -175,7 +175,12 @@ def test_every_stage_records_its_numeric_environment_beside_its_device(smoke_wor
             k: v for k, v in expected.items() if k != "loaded_before"}, path.relative_to(root)
         assert recorded(path)["loaded_before"] == "none", path.relative_to(root)
     runs, _ = study_runs(root, "base", "sft", "fvs", "eval")
-    assert runs and all(r.data.params.get("numerics.MKL_CBWR") == expected["MKL_CBWR"] for r in runs)
+
+    def logged(run):  # a model's run params hold `numerics`; the eval run's hold it in its protocol
+        return run.data.params.get("numerics.MKL_CBWR", run.data.params.get("eval.numerics.MKL_CBWR"))
+
+    assert runs and all(logged(r) == expected["MKL_CBWR"] for r in runs), [
+        (r.data.tags.get("mlflow.runName"), logged(r)) for r in runs]
 
 
 @pytest.mark.skipif(numerics.host_isa() == "other", reason="the caps apply to x86-64 hosts with AVX2")
